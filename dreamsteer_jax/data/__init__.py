@@ -1,0 +1,1 @@
+"""Trajectory datasets: generation with MJX, sharded storage, deterministic window loading."""

@@ -1,0 +1,15 @@
+"""Test-wide settings: CPU, persistent compilation cache (compilation dominates CPU test time)."""
+
+import os
+
+os.environ.setdefault("JAX_PLATFORMS", "cpu")
+os.environ.setdefault(
+    "JAX_COMPILATION_CACHE_DIR", os.path.join(os.path.expanduser("~"), ".cache", "dreamsteer_jax", "jax_cache")
+)
+
+import dreamsteer_jax  # noqa: E402,F401  (sets XLA flags before the backend starts)
+import jax  # noqa: E402
+
+jax.config.update("jax_compilation_cache_dir", os.environ["JAX_COMPILATION_CACHE_DIR"])
+jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)
+jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)

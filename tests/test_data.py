@@ -1,0 +1,103 @@
+"""Shard writer / window loader: round trip, determinism, padding, bad input."""
+
+import json
+
+import numpy as np
+import pytest
+
+from dreamsteer_jax.data.loader import WindowLoader
+from dreamsteer_jax.data.shards import ShardWriter, read_manifest
+
+
+def _episodes(n, t, lengths, v=2, hw=8, seed=0):
+    rng = np.random.default_rng(seed)
+    valid = np.arange(t)[None, :] < np.asarray(lengths)[:, None]
+    step = np.broadcast_to(np.arange(t, dtype=np.float32)[None, :], (n, t))
+    return {
+        "images": rng.integers(0, 255, (n, t, v, hw, hw, 3), dtype=np.uint8),
+        "view_mask": np.ones((n, t, v), bool),
+        "joint_pos": np.repeat(step[..., None], 7, -1).astype(np.float32),
+        "ee_pos": np.zeros((n, t, 3), np.float32),
+        "ee_quat": np.tile(np.array([1, 0, 0, 0], np.float32), (n, t, 1)),
+        "gripper_width": np.zeros((n, t, 1), np.float32),
+        "actions": np.zeros((n, t, 7), np.float32),
+        "joint_targets": np.zeros((n, t, 8), np.float32),
+        "progress": (step / t).astype(np.float32),
+        "success": np.zeros((n, t), bool),
+        "valid": valid,
+        "object_id": np.arange(n, dtype=np.int32),
+        "episode_success": np.zeros((n,), bool),
+    }
+
+
+def _meta(n, kind="expert"):
+    return [{"instruction": f"Pick up the cube {i}.", "task": "policy_train", "kind": kind, "object": "cube"}
+            for i in range(n)]
+
+
+@pytest.fixture()
+def dataset(tmp_path):
+    w = ShardWriter(tmp_path / "ds", config={"preset": "tiny"})
+    w.add(_episodes(3, 12, [12, 5, 9]), _meta(3))
+    w.add(_episodes(2, 12, [12, 12], seed=1), _meta(2, kind="play"))
+    return tmp_path / "ds"
+
+
+def test_manifest_round_trip(dataset):
+    m = read_manifest(dataset)
+    assert m["episodes"] == 5 and len(m["shards"]) == 2
+    assert m["fields"]["images"]["shape"] == [12, 2, 8, 8, 3]
+    assert m["config"] == {"preset": "tiny"}
+
+
+def test_batches_deterministic_and_shaped(dataset):
+    a = WindowLoader(dataset, window=6, batch_size=4, seed=3)
+    b = WindowLoader(dataset, window=6, batch_size=4, seed=3)
+    x, y = a.batch(7), b.batch(7)
+    for k in x:
+        np.testing.assert_array_equal(x[k], y[k])
+    assert x["images"].shape == (4, 6, 2, 8, 8, 3) and x["images"].dtype == np.uint8
+    assert x["instruction"].shape == (4,)
+    assert not all(np.array_equal(a.batch(0)["joint_pos"], a.batch(s)["joint_pos"]) for s in range(1, 4))
+
+
+def test_windows_are_contiguous_and_padded(dataset):
+    loader = WindowLoader(dataset, window=8, batch_size=64, seed=0)
+    batch = loader.batch(0)
+    t = batch["joint_pos"][..., 0]  # joint_pos encodes the step index
+    for row, valid in zip(t, batch["valid"]):
+        n_valid = valid.sum()
+        np.testing.assert_array_equal(np.diff(row[:n_valid]), 1.0)
+        assert np.all(row[n_valid:] == row[n_valid - 1])  # edge padding
+        assert valid[:n_valid].all() and not valid[n_valid:].any()
+    assert (~batch["valid"]).any(), "episode of length 5 < window 8 must be padded"
+
+
+def test_filter_and_errors(dataset, tmp_path):
+    play = WindowLoader(dataset, window=2, batch_size=2, episode_filter=lambda m: m["kind"] == "play")
+    assert play.num_episodes == 2
+    with pytest.raises(ValueError, match="no episodes left"):
+        WindowLoader(dataset, window=2, batch_size=2, episode_filter=lambda m: False)
+    with pytest.raises(ValueError, match="window must be >= 1, got 0"):
+        WindowLoader(dataset, window=0, batch_size=2)
+    with pytest.raises(KeyError, match="unknown fields"):
+        WindowLoader(dataset, window=2, batch_size=2, fields=["pixels"])
+    with pytest.raises(FileNotFoundError, match="no manifest.json"):
+        WindowLoader(tmp_path, window=2, batch_size=2)
+    (tmp_path / "bad").mkdir()
+    (tmp_path / "bad" / "manifest.json").write_text("{oops")
+    with pytest.raises(ValueError, match="not valid JSON"):
+        read_manifest(tmp_path / "bad")
+
+
+def test_writer_rejects_bad_arrays(tmp_path):
+    w = ShardWriter(tmp_path / "x")
+    eps = _episodes(2, 4, [4, 4])
+    with pytest.raises(TypeError, match="'actions': expected dtype float32, got float64"):
+        w.add({**eps, "actions": eps["actions"].astype(np.float64)}, _meta(2))
+    missing = dict(eps)
+    del missing["progress"]
+    with pytest.raises(KeyError, match="missing fields \\['progress'\\]"):
+        w.add(missing, _meta(2))
+    with pytest.raises(ValueError, match="expected 2 entries, got 1"):
+        w.add(eps, _meta(1))
