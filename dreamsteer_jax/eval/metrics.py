@@ -1,0 +1,53 @@
+"""Statistics for results files: Wilson intervals, Pearson / Spearman with confidence intervals."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+
+def wilson_interval(successes: int, trials: int, z: float = 1.959964) -> tuple[float, float]:
+    """Wilson score 95% interval for a binomial rate (as the paper reports)."""
+    if trials <= 0:
+        raise ValueError(f"wilson_interval: trials must be > 0, got {trials}")
+    if not 0 <= successes <= trials:
+        raise ValueError(f"wilson_interval: successes must be in [0, {trials}], got {successes}")
+    p = successes / trials
+    denom = 1 + z * z / trials
+    centre = (p + z * z / (2 * trials)) / denom
+    half = z * math.sqrt(p * (1 - p) / trials + z * z / (4 * trials * trials)) / denom
+    return max(0.0, centre - half), min(1.0, centre + half)
+
+
+def rate_row(successes: int, trials: int) -> dict:
+    lo, hi = wilson_interval(successes, trials)
+    return {"trials": int(trials), "successes": int(successes), "rate": successes / trials, "ci95": [lo, hi]}
+
+
+def pearson(x, y) -> tuple[float, tuple[float, float]]:
+    """Pearson r with a Fisher-z 95% interval."""
+    x, y = np.asarray(x, np.float64), np.asarray(y, np.float64)
+    if x.shape != y.shape or x.ndim != 1 or x.size < 4:
+        raise ValueError(f"pearson: need two equal-length 1-D arrays of >= 4 values, got {x.shape} and {y.shape}")
+    r = float(np.corrcoef(x, y)[0, 1])
+    zr = math.atanh(max(min(r, 0.999999), -0.999999))
+    half = 1.959964 / math.sqrt(x.size - 3)
+    return r, (math.tanh(zr - half), math.tanh(zr + half))
+
+
+def _ranks(a: np.ndarray) -> np.ndarray:
+    order = np.argsort(a, kind="stable")
+    ranks = np.empty(a.size, np.float64)
+    ranks[order] = np.arange(a.size)
+    for v in np.unique(a):  # average ranks over ties
+        m = a == v
+        if m.sum() > 1:
+            ranks[m] = ranks[m].mean()
+    return ranks
+
+
+def spearman(x, y) -> float:
+    """Spearman rank correlation (Pearson on average ranks)."""
+    x, y = np.asarray(x, np.float64), np.asarray(y, np.float64)
+    return pearson(_ranks(x), _ranks(y))[0]

@@ -1,0 +1,1 @@
+"""DreamSteer: propose -> imagine -> score -> select, compiled as one function."""
