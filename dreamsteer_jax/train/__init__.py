@@ -1,0 +1,2 @@
+"""Training: the shared trainer (``trainer.fit``), checkpoints, sharding, and the world-model /
+tokenizer training entry points."""

@@ -1,0 +1,223 @@
+"""Trainer, checkpointing and sharding tests on a tiny regression problem (CPU)."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+import textwrap
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from flax import nnx
+
+from dreamsteer_jax.train import checkpoint, sharding
+from dreamsteer_jax.train.trainer import TrainConfig, fit, make_lr_schedule, make_optimizer
+
+
+class Tiny(nnx.Module):
+    def __init__(self, rngs: nnx.Rngs):
+        self.l1 = nnx.Linear(3, 16, rngs=rngs)
+        self.l2 = nnx.Linear(16, 1, rngs=rngs)
+
+    def __call__(self, x):
+        return self.l2(jax.nn.gelu(self.l1(x)))[..., 0]
+
+
+W_TRUE = np.array([1.0, -2.0, 0.5], np.float32)
+
+
+def get_batch(step: int, batch_size: int = 8) -> dict:
+    rs = np.random.default_rng(step)
+    x = rs.normal(size=(batch_size, 3)).astype(np.float32)
+    return {"x": x, "y": x @ W_TRUE, "instruction": np.array(["pick"] * batch_size, dtype=object)}
+
+
+def mse(model, batch, rng):
+    err = model(batch["x"]) - batch["y"]
+    return jnp.mean(err.astype(jnp.float32) ** 2), {"abs_err": jnp.mean(jnp.abs(err))}
+
+
+def noisy_mse(model, batch, rng):  # uses the rng: resumed runs must see the same per-step keys
+    x = batch["x"] + 0.01 * jax.random.normal(rng, batch["x"].shape)
+    return jnp.mean((model(x) - batch["y"]) ** 2), {}
+
+
+CFG = TrainConfig(steps=30, batch_size=8, lr=5e-2, warmup_steps=3, log_every=5, ckpt_every=10)
+
+
+def params_of(model):
+    return jax.tree.map(np.asarray, nnx.to_pure_dict(nnx.state(model, nnx.Param)))
+
+
+def test_lr_schedule_warmup_and_cosine():
+    sched = make_lr_schedule(CFG)
+    assert float(sched(0)) == 0.0
+    assert float(sched(3)) == pytest.approx(CFG.lr)
+    assert float(sched(CFG.steps)) == pytest.approx(0.05 * CFG.lr)
+    vals = [float(sched(s)) for s in range(3, CFG.steps + 1)]
+    assert all(a >= b for a, b in zip(vals, vals[1:]))
+
+
+def test_optimizer_clips_global_norm():
+    cfg = TrainConfig(steps=10, lr=1.0, warmup_steps=0, weight_decay=0.0, grad_clip=0.5)
+    tx = make_optimizer(cfg)
+    p = {"w": jnp.zeros((4, 4))}
+    state = tx.init(p)
+    # Clipping at 0.5 scales a norm-100 gradient to 0.5 before Adam: its first moment is bounded.
+    _, state = tx.update({"w": jnp.full((4, 4), 25.0)}, state, p)
+    mu = state[1][0].mu["w"]
+    assert float(jnp.linalg.norm(mu)) == pytest.approx(0.1 * 0.5, rel=1e-4)
+
+
+@pytest.mark.parametrize(
+    "kwargs,field", [({"steps": 0}, "steps"), ({"lr": 0.0}, "lr"), ({"weight_decay": -1.0}, "weight_decay")]
+)
+def test_config_validation(kwargs, field):
+    with pytest.raises(ValueError, match=field):
+        TrainConfig(**kwargs)
+
+
+@pytest.fixture(scope="module")
+def trained(tmp_path_factory):
+    out = str(tmp_path_factory.mktemp("fit"))
+    calls = {"mse": 0, "noisy": 0}
+
+    def counted(name, fn):
+        def wrapped(model, batch, rng):
+            calls[name] += 1  # Python side effect: runs once per trace
+            return fn(model, batch, rng)
+
+        return wrapped
+
+    model = Tiny(nnx.Rngs(0))
+    before = params_of(model)
+    trained_model, hist = fit(
+        model,
+        {"mse": counted("mse", mse), "noisy": counted("noisy", noisy_mse)},
+        lambda s: "mse" if s % 3 else "noisy",
+        get_batch,
+        CFG,
+        out,
+        progress=False,
+    )
+    return dict(out=out, model=trained_model, hist=hist, calls=calls, before=before, original=model)
+
+
+def test_fit_loss_falls_and_logs(trained):
+    hist = trained["hist"]
+    assert [r["step"] for r in hist] == [5, 10, 15, 20, 25, 30]
+    assert hist[-1]["loss"] < 0.2 * hist[0]["loss"]
+    for key in ("loss", "grad_norm", "lr", "steps_per_s", "objective"):
+        assert key in hist[-1]
+    with open(os.path.join(trained["out"], "metrics.jsonl")) as f:
+        rows = [json.loads(ln) for ln in f]
+    assert [r["step"] for r in rows] == [r["step"] for r in hist]
+    assert sorted(os.listdir(os.path.join(trained["out"], "checkpoints"))) == ["10", "20", "30"]
+
+
+def test_each_objective_traced_once(trained):
+    assert trained["calls"] == {"mse": 1, "noisy": 1}
+
+
+def test_input_module_untouched(trained):
+    chex_equal = jax.tree.map(np.array_equal, trained["before"], params_of(trained["original"]))
+    assert all(jax.tree.leaves(chex_equal))
+
+
+def test_rerun_when_finished_is_a_noop_restore(trained):
+    model, hist = fit(Tiny(nnx.Rngs(1)), {"mse": mse}, lambda s: "mse", get_batch, CFG, trained["out"], progress=False)
+    assert hist == []
+    jax.tree.map(np.testing.assert_array_equal, params_of(model), params_of(trained["model"]))
+
+
+class Crash(Exception):
+    pass
+
+
+def test_resume_continues_identically(tmp_path, trained):
+    def crashing(step):
+        if step == 20:
+            raise Crash
+        return get_batch(step)
+
+    losses = {"mse": mse, "noisy": noisy_mse}
+    sched = lambda s: "mse" if s % 3 else "noisy"  # noqa: E731
+    with pytest.raises(Crash):
+        fit(Tiny(nnx.Rngs(0)), losses, sched, crashing, CFG, str(tmp_path), progress=False)
+    # A different init proves the parameters really come from the checkpoint.
+    model, hist = fit(Tiny(nnx.Rngs(7)), losses, sched, get_batch, CFG, str(tmp_path), progress=False)
+    assert hist[0]["step"] == 25
+    jax.tree.map(
+        lambda a, b: np.testing.assert_allclose(a, b, rtol=1e-6, atol=1e-7), params_of(model), params_of(trained["model"])
+    )
+    with open(tmp_path / "metrics.jsonl") as f:
+        assert [json.loads(ln)["step"] for ln in f] == [5, 10, 15, 20, 25, 30]
+
+
+def test_save_load_model_roundtrip(tmp_path, trained):
+    path = str(tmp_path / "bundle")
+    checkpoint.save_model(trained["model"], path)
+    loaded = checkpoint.load_model(Tiny(nnx.Rngs(3)), path)
+    x = get_batch(99)["x"]
+    np.testing.assert_array_equal(np.asarray(loaded(x)), np.asarray(trained["model"](x)))
+    with pytest.raises(ValueError, match="does not match|shapes"):
+        checkpoint.load_model(nnx.Linear(3, 2, rngs=nnx.Rngs(0)), path)
+    with pytest.raises(FileNotFoundError):
+        checkpoint.load_model(Tiny(nnx.Rngs(3)), str(tmp_path / "missing"))
+
+
+def test_bad_schedule_and_batch_errors():
+    cfg = TrainConfig(steps=2, warmup_steps=0)
+    with pytest.raises(KeyError, match="'nope'"):
+        fit(Tiny(nnx.Rngs(0)), {"mse": mse}, lambda s: "nope", get_batch, cfg, None, progress=False)
+    with pytest.raises(ValueError, match="losses"):
+        fit(Tiny(nnx.Rngs(0)), {}, lambda s: "mse", get_batch, cfg, None, progress=False)
+    mesh = sharding.make_mesh(1)
+    with pytest.raises(ValueError, match="n_devices"):
+        sharding.make_mesh(len(jax.devices()) + 1)
+    assert set(sharding.shard_batch(get_batch(0), mesh)) == {"x", "y"}  # str leaves dropped
+
+
+def test_bf16_compute_keeps_f32_params():
+    cfg = TrainConfig(steps=20, lr=1e-2, warmup_steps=2, bf16=True, log_every=10)
+    model, hist = fit(Tiny(nnx.Rngs(0)), {"mse": mse}, lambda s: "mse", get_batch, cfg, None, progress=False)
+    assert all(x.dtype == jnp.float32 for x in jax.tree.leaves(params_of(model)))
+    assert hist[-1]["loss"] < hist[0]["loss"]
+
+
+MULTI_DEVICE_SCRIPT = textwrap.dedent(
+    """
+    import os, sys, json
+    os.environ["XLA_FLAGS"] = "--xla_force_host_platform_device_count=8"
+    os.environ["JAX_PLATFORMS"] = "cpu"
+    sys.path.insert(0, {tests!r})
+    import jax, numpy as np
+    from flax import nnx
+    from test_trainer import Tiny, get_batch, mse, CFG, params_of
+    from dreamsteer_jax.train.sharding import make_mesh
+    from dreamsteer_jax.train.trainer import fit
+    assert len(jax.devices()) == 8, jax.devices()
+    out = {{}}
+    for n in (1, 8):
+        model, hist = fit(Tiny(nnx.Rngs(0)), {{"mse": mse}}, lambda s: "mse", get_batch, CFG,
+                          None, mesh=make_mesh(n), progress=False)
+        leaves = jax.tree.leaves(params_of(model))
+        out[n] = dict(loss=hist[-1]["loss"], flat=np.concatenate([np.ravel(x) for x in leaves]).tolist())
+    print("RESULT" + json.dumps(out))
+    """
+)
+
+
+def test_data_parallel_8_devices_matches_1():
+    script = MULTI_DEVICE_SCRIPT.format(tests=os.path.dirname(__file__))
+    env = {k: v for k, v in os.environ.items() if k != "XLA_FLAGS"}
+    proc = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, env=env, timeout=300)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    line = next(ln for ln in proc.stdout.splitlines() if ln.startswith("RESULT"))
+    res = json.loads(line[len("RESULT") :])
+    np.testing.assert_allclose(res["8"]["flat"], res["1"]["flat"], rtol=1e-4, atol=1e-5)
+    assert res["8"]["loss"] < 0.5
