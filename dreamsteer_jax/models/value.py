@@ -1,0 +1,194 @@
+"""Pairwise progress critic (VLAC stand-in): V(o_prev, o_next, instruction) in [-1, 1].
+
+Scores ONE view (``ValueConfig.view_index``, 0 = the left external camera) and is
+antisymmetric BY CONSTRUCTION, exactly in floating point:
+
+    e      = TextEncoder(tokens)                        instruction embedding [Dt]
+    f(o)   = ConvEncoder(o, FiLM by e)                  per-frame features [Df]
+    s      = f(a) + f(b)                                symmetric   (a + b == b + a exactly)
+    u      = f(b) - f(a)                                antisymmetric ((a - b) == -(b - a) exactly)
+    c1, c2 = split(MLP([s, e]))                         symmetric gates
+    h1     = softsign(W1 u) * c1;  h2 = softsign(W2 h1) * c2;  d = w3 . h2
+    progress(a, b) = sign(d) * tanh(|d|)
+
+W1, W2, w3 carry no bias and softsign(x) = x / (1 + |x|) is odd, so d(b, a) = -d(a, b)
+bit for bit, progress(a, b) == -progress(b, a) and progress(a, a) == 0 (u == 0). The
+instruction enters twice: FiLM on the visual features (which object and receptacle to look
+at) and the gates (how a feature change counts as progress for this task).
+
+``trajectory_score(frames[H+1], tokens) = sum_{j=1..H} progress(frames[j-1], frames[j])``
+encodes every frame once (vmap) and the instruction once; ``frames[0]`` is the real current
+observation, the rest imagined (decoded) frames. Scores only need to rank the candidates of one
+steering step.
+
+``ValueCritic`` wraps the module for the steering loop: ``critic.progress(params, a, b,
+tokens)`` and ``critic.trajectory_score(params, frames, tokens)`` take the module state as
+``params`` and are pure and jittable.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import chex
+import jax
+import jax.numpy as jnp
+from flax import nnx
+from jaxtyping import Array, Float, Int, PRNGKeyArray, UInt8
+
+from dreamsteer_jax.models import text as text_lib
+from dreamsteer_jax.models.encoders import MLP, ConvEncoder, check_image
+
+
+@dataclasses.dataclass(frozen=True)
+class ValueConfig:
+    """Critic sizes and its training-pair recipe.
+
+    ``label_scale``: label = clip(label_scale * (progress_j - progress_i), -1, 1). Progress runs
+    0 -> 1 over a whole scripted episode of roughly 60-120 control steps, so a chunk (H = 10
+    steps) gains about 0.08-0.17; a scale of 6 maps that to ~0.5-1 and saturates only for gaps
+    beyond about two chunks.
+    """
+
+    image_size: int = 32
+    view_index: int = 0  # types.VIEWS[0] == "left"
+    feature_dim: int = 64  # Df
+    enc_channels: tuple[int, ...] = (16, 32, 32)
+    enc_strides: tuple[int, ...] = (2, 2, 1)
+    hidden: int = 64
+    text: text_lib.TextConfig = text_lib.PRESETS["tiny"]
+    # training pairs
+    label_scale: float = 6.0
+    max_gap: int = 10  # usual gaps 1..max_gap (= H)
+    long_gap_prob: float = 0.2  # else a gap up to the window length
+    recon_fraction: float = 0.5  # share of pairs passed through ``reconstruct`` when given
+
+    def __post_init__(self):
+        for name in ("image_size", "feature_dim", "hidden", "max_gap"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"ValueConfig.{name}: expected >= 1, got {getattr(self, name)}")
+        if self.view_index < 0:
+            raise ValueError(f"ValueConfig.view_index: expected >= 0, got {self.view_index}")
+        if not self.label_scale > 0:
+            raise ValueError(f"ValueConfig.label_scale: expected > 0, got {self.label_scale}")
+        for name in ("long_gap_prob", "recon_fraction"):
+            if not 0.0 <= getattr(self, name) <= 1.0:
+                raise ValueError(f"ValueConfig.{name}: expected in [0, 1], got {getattr(self, name)}")
+        if len(self.enc_channels) != len(self.enc_strides):
+            raise ValueError(
+                "ValueConfig.enc_channels/enc_strides: expected equal lengths, got "
+                f"{len(self.enc_channels)} and {len(self.enc_strides)}"
+            )
+
+
+PRESETS: dict[str, ValueConfig] = {
+    "tiny": ValueConfig(),
+    "sim": ValueConfig(
+        image_size=64,
+        feature_dim=256,
+        enc_channels=(32, 64, 128, 128),
+        enc_strides=(2, 2, 2, 1),
+        hidden=256,
+        text=text_lib.PRESETS["sim"],
+    ),
+    "paper": ValueConfig(
+        image_size=224,
+        feature_dim=1024,
+        enc_channels=(64, 128, 256, 512, 512),
+        enc_strides=(2, 2, 2, 2, 1),
+        hidden=1024,
+        text=text_lib.PRESETS["paper"],
+    ),
+}
+
+
+def _softsign(x: Array) -> Array:
+    return x / (1.0 + jnp.abs(x))  # exactly odd, unlike library tanh approximations
+
+
+def _odd_tanh(d: Float[Array, "..."]) -> Float[Array, "..."]:
+    t = jnp.tanh(jnp.abs(d))
+    return jnp.where(d < 0, -t, t)
+
+
+class ValueModel(nnx.Module):
+    """The critic module (single instance; see the module docstring)."""
+
+    def __init__(self, cfg: ValueConfig, *, rngs: nnx.Rngs):
+        self.cfg = cfg
+        f, h, t = cfg.feature_dim, cfg.hidden, cfg.text.out_dim
+        self.text = text_lib.TextEncoder(cfg.text, rngs=rngs)
+        self.vision = ConvEncoder(cfg.image_size, cfg.enc_channels, cfg.enc_strides, f, cond_dim=t, rngs=rngs)
+        self.gates = MLP(f + t, h, 2 * h, rngs=rngs)
+        self.w1 = nnx.Linear(f, h, use_bias=False, rngs=rngs)
+        self.w2 = nnx.Linear(h, h, use_bias=False, rngs=rngs)
+        self.w3 = nnx.Linear(h, 1, use_bias=False, rngs=rngs)
+
+    def embed_text(self, tokens: Int[Array, "L"]) -> Float[Array, "Dt"]:
+        text_lib.check_tokens(tokens, self.cfg.text)
+        return self.text(tokens)
+
+    def features(self, image: UInt8[Array, "h w 3"], e: Float[Array, "Dt"]) -> Float[Array, "Df"]:
+        return self.vision(image, e)
+
+    def pair_logit(self, fa: Float[Array, "Df"], fb: Float[Array, "Df"], e: Float[Array, "Dt"]) -> Float[Array, ""]:
+        """d(a, b); exactly -d(b, a)."""
+        c1, c2 = jnp.split(self.gates(jnp.concatenate([fa + fb, e])), 2)
+        h1 = _softsign(self.w1(fb - fa)) * c1
+        h2 = _softsign(self.w2(h1)) * c2
+        return self.w3(h2)[0]
+
+    def progress(
+        self, image_prev: UInt8[Array, "h w 3"], image_next: UInt8[Array, "h w 3"], tokens: Int[Array, "L"]
+    ) -> Float[Array, ""]:
+        """Progress from ``image_prev`` to ``image_next`` under the instruction, in [-1, 1]."""
+        s = self.cfg.image_size
+        check_image(image_prev, s, "image_prev")
+        check_image(image_next, s, "image_next")
+        e = self.embed_text(tokens)
+        return _odd_tanh(self.pair_logit(self.features(image_prev, e), self.features(image_next, e), e))
+
+    def trajectory_score(self, frames: UInt8[Array, "H+1 h w 3"], tokens: Int[Array, "L"]) -> Float[Array, ""]:
+        """Sum of consecutive-pair progress over ``frames`` (frames[0] = the real observation)."""
+        s = self.cfg.image_size
+        shape = getattr(frames, "shape", None)
+        if shape is None or len(shape) != 4 or shape[0] < 2 or shape[1:] != (s, s, 3):
+            raise ValueError(f"frames: expected shape (H+1 >= 2, {s}, {s}, 3), got {shape}")
+        if frames.dtype != jnp.uint8:
+            raise TypeError(f"frames: expected dtype uint8, got {frames.dtype}")
+        e = self.embed_text(tokens)
+        feats = jax.vmap(lambda img: self.features(img, e))(frames)
+        logits = jax.vmap(lambda fa, fb: self.pair_logit(fa, fb, e))(feats[:-1], feats[1:])
+        chex.assert_shape(logits, (frames.shape[0] - 1,))
+        return _odd_tanh(logits).sum()
+
+
+class ValueCritic:
+    """Functional wrapper: ``critic = ValueCritic(cfg); params = critic.init(rng)`` or
+    ``critic, params = ValueCritic.from_model(model)``; methods take ``params`` first."""
+
+    def __init__(self, cfg: ValueConfig, graphdef=None):
+        self.cfg = cfg
+        if graphdef is None:
+            graphdef, _ = nnx.split(nnx.eval_shape(lambda: ValueModel(cfg, rngs=nnx.Rngs(0))))
+        self.graphdef = graphdef
+
+    @classmethod
+    def from_model(cls, model: ValueModel) -> tuple[ValueCritic, nnx.State]:
+        graphdef, params = nnx.split(model)
+        return cls(model.cfg, graphdef), params
+
+    def init(self, rng: PRNGKeyArray) -> nnx.State:
+        return nnx.split(ValueModel(self.cfg, rngs=nnx.Rngs(rng)))[1]
+
+    def model(self, params: nnx.State) -> ValueModel:
+        return nnx.merge(self.graphdef, params)
+
+    def progress(self, params, image_prev, image_next, instruction_tokens) -> Float[Array, ""]:
+        return self.model(params).progress(image_prev, image_next, instruction_tokens)
+
+    def trajectory_score(self, params, frames, instruction_tokens) -> Float[Array, ""]:
+        return self.model(params).trajectory_score(frames, instruction_tokens)
+
+
+__all__ = ["PRESETS", "ValueConfig", "ValueCritic", "ValueModel"]
