@@ -233,3 +233,10 @@ def sinusoidal_embedding(
     period = min_period * (max_period / min_period) ** fraction
     angles = 2.0 * jnp.pi * t / period
     return jnp.concatenate([jnp.sin(angles), jnp.cos(angles)])
+
+
+def vmap_module(module: nnx.Module, fn: Callable[..., Any], *batched: Any) -> Any:
+    """``jax.vmap`` of ``fn(module, *args)`` over the leading axis of every ``batched`` pytree,
+    with the module's state broadcast (split once, merged inside)."""
+    graphdef, state = nnx.split(module)
+    return jax.vmap(lambda *args: fn(nnx.merge(graphdef, state), *args))(*batched)

@@ -1,0 +1,204 @@
+"""Training and evaluation of the pairwise progress critic.
+
+Pipeline: ``get_batch(step)`` (window batches of the data contract; train on BROAD data: the
+world_train objects, every data kind, successes and failures) -> ``value_pairs`` (host side,
+deterministic in step) -> ``trainer.fit`` with ``value_loss``.
+
+Pairs: from each window, frames (o_i, o_j) of the scored view with j = i + gap, gap uniform in
+1..max_gap (= H), or with probability ``long_gap_prob`` uniform up to the window's valid
+length; label = clip(label_scale * (progress_j - progress_i), -1, 1). Reversed pairs need no
+augmentation: the critic is exactly antisymmetric, so (o_j, o_i) with label -y gives the same
+loss as (o_i, o_j) with y.
+
+Decoded frames: at deployment the critic scores frames decoded by the world model's frozen
+tokenizer. With ``reconstruct(images uint8[N, h, w, 3]) -> uint8[N, h, w, 3]`` given, a
+``recon_fraction`` share of the pairs is passed through it: half of those in both frames, half
+in the later frame only (the deployment case j = 1: a real o_t next to an imagined o_t+1).
+
+Evaluation: ``spearman`` (re-exported from ``eval.metrics``), ``pairwise_ranking_accuracy`` and
+``score_windows`` (trajectory scores of H+1-frame windows against their progress gains).
+"""
+
+from __future__ import annotations
+
+import os
+from collections.abc import Callable, Mapping
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from flax import nnx
+
+from dreamsteer_jax.eval.metrics import spearman
+from dreamsteer_jax.models import text as text_lib
+from dreamsteer_jax.models.encoders import vmap_module
+from dreamsteer_jax.models.value import ValueConfig, ValueModel
+from dreamsteer_jax.train import checkpoint as ckpt
+from dreamsteer_jax.train import trainer
+from dreamsteer_jax.train.policy_train import fake_batch
+
+Reconstruct = Callable[[np.ndarray], np.ndarray]
+
+
+def _scored_view(raw: Mapping[str, np.ndarray], cfg: ValueConfig) -> tuple[np.ndarray, np.ndarray]:
+    for k in ("images", "view_mask", "progress", "valid", "instruction"):
+        if k not in raw:
+            raise KeyError(f"batch: missing key {k!r}; got {sorted(raw)}")
+    images = np.asarray(raw["images"])
+    if images.ndim != 6 or images.shape[-3:] != (cfg.image_size, cfg.image_size, 3):
+        raise ValueError(
+            f"batch['images']: expected [B, T, V, {cfg.image_size}, {cfg.image_size}, 3], got {images.shape}"
+        )
+    if cfg.view_index >= images.shape[2]:
+        raise ValueError(f"ValueConfig.view_index: expected < V={images.shape[2]}, got {cfg.view_index}")
+    return images[:, :, cfg.view_index], np.asarray(raw["view_mask"])[:, :, cfg.view_index]
+
+
+def _apply_reconstruct(reconstruct: Reconstruct, images: np.ndarray) -> np.ndarray:
+    out = np.asarray(reconstruct(images))
+    if out.shape != images.shape or out.dtype != np.uint8:
+        raise ValueError(
+            f"reconstruct: expected uint8 images of shape {images.shape}, got {out.dtype} {out.shape}"
+        )
+    return out
+
+
+def value_pairs(
+    raw: Mapping[str, np.ndarray],
+    tokenizer: text_lib.Tokenizer,
+    cfg: ValueConfig,
+    rng: np.random.Generator,
+    reconstruct: Reconstruct | None = None,
+) -> dict[str, np.ndarray]:
+    """Window batch -> one training pair per window (host side, numpy).
+
+    Returns ``image_prev``/``image_next`` uint8[B,h,w,3], ``tokens`` int32[B,L], ``label``
+    f32[B] (in [-1, 1]), ``gain`` f32[B] (raw progress difference) and ``weight`` f32[B]
+    (0 where the window has < 2 valid steps or the scored view is missing).
+    """
+    frames, present = _scored_view(raw, cfg)
+    valid = np.asarray(raw["valid"], bool) & present
+    progress = np.asarray(raw["progress"], np.float32)
+    b = frames.shape[0]
+    i_idx, j_idx, weight = np.zeros(b, int), np.zeros(b, int), np.zeros(b, np.float32)
+    for e in range(b):
+        steps = np.flatnonzero(valid[e])
+        n = steps.size
+        if n < 2:
+            continue
+        long = rng.random() < cfg.long_gap_prob
+        gap = int(rng.integers(1, (n - 1 if long else min(cfg.max_gap, n - 1)) + 1))
+        p = int(rng.integers(0, n - gap))
+        i_idx[e], j_idx[e], weight[e] = steps[p], steps[p + gap], 1.0
+    rows = np.arange(b)
+    prev, nxt = frames[rows, i_idx], frames[rows, j_idx]
+    if reconstruct is not None and cfg.recon_fraction > 0:
+        u = rng.random(b)
+        both = u < cfg.recon_fraction / 2
+        next_only = ~both & (u < cfg.recon_fraction)
+        prev = np.where(both[:, None, None, None], _apply_reconstruct(reconstruct, prev), prev)
+        nxt = np.where((both | next_only)[:, None, None, None], _apply_reconstruct(reconstruct, nxt), nxt)
+    gain = progress[rows, j_idx] - progress[rows, i_idx]
+    return dict(
+        image_prev=prev,
+        image_next=nxt,
+        tokens=tokenizer.encode_batch(list(raw["instruction"]))[0],
+        label=np.clip(cfg.label_scale * gain, -1.0, 1.0).astype(np.float32),
+        gain=gain.astype(np.float32),
+        weight=weight,
+    )
+
+
+def value_loss(model: ValueModel, batch: Mapping[str, jax.Array], rng: jax.Array) -> tuple[jax.Array, dict]:
+    """``trainer.LossFn``: weighted MSE between progress(prev, next) and the label."""
+    del rng  # deterministic objective
+    pred = vmap_module(model, lambda m, a, b, tok: m.progress(a, b, tok), batch["image_prev"], batch["image_next"], batch["tokens"])
+    label = batch["label"].astype(jnp.float32)
+    w = batch["weight"].astype(jnp.float32)
+    denom = jnp.maximum(w.sum(), 1.0)
+    mse = (jnp.square(pred - label) * w).sum() / denom
+    moving = w * (jnp.abs(label) > 0.05)
+    sign_acc = ((jnp.sign(pred) == jnp.sign(label)) * moving).sum() / jnp.maximum(moving.sum(), 1.0)
+    return mse, {"value_mse": mse, "sign_acc": sign_acc}
+
+
+def train_value(
+    cfg: ValueConfig,
+    get_batch: Callable[[int], Mapping[str, np.ndarray]],
+    train_cfg: trainer.TrainConfig,
+    out_dir: str | None,
+    reconstruct: Reconstruct | None = None,
+    progress: bool = True,
+) -> tuple[ValueModel, list[dict]]:
+    """Trains the critic through ``trainer.fit``; returns (trained model, metric rows).
+
+    Pair sampling is deterministic in ``(train_cfg.seed, step)``, so resumed runs see the same
+    pairs. With an ``out_dir`` the final parameters are also saved to ``out_dir/model``.
+    """
+    tokenizer = text_lib.Tokenizer.from_config(cfg.text)
+
+    def pairs(step: int) -> dict[str, np.ndarray]:
+        rng = np.random.default_rng([train_cfg.seed, step])
+        return value_pairs(get_batch(step), tokenizer, cfg, rng, reconstruct)
+
+    model = ValueModel(cfg, rngs=nnx.Rngs(train_cfg.seed))
+    model, history = trainer.fit(
+        model, {"value": value_loss}, lambda step: "value", pairs, train_cfg, out_dir, progress=progress
+    )
+    if out_dir is not None:
+        ckpt.save_model(model, os.path.join(out_dir, "model"))
+    return model, history
+
+
+# ----- evaluation ------------------------------------------------------------------------------
+def pairwise_ranking_accuracy(scores, gains, group_ids) -> float:
+    """Share of within-group pairs with different gains that the scores order the same way.
+
+    Ties in scores count one half. Pools the pairs of all groups; NaN when no group holds two
+    items with different gains.
+    """
+    scores, gains, groups = (np.asarray(x).reshape(-1) for x in (scores, gains, group_ids))
+    if not scores.shape == gains.shape == groups.shape:
+        raise ValueError(
+            f"pairwise_ranking_accuracy: expected equal lengths, got scores {scores.shape}, "
+            f"gains {gains.shape}, group_ids {groups.shape}"
+        )
+    correct, total = 0.0, 0
+    for g in np.unique(groups):
+        s, y = scores[groups == g], gains[groups == g]
+        ds = np.sign(s[:, None] - s[None, :])
+        dy = np.sign(y[:, None] - y[None, :])
+        upper = np.triu(np.ones_like(dy, bool), k=1) & (dy != 0)
+        correct += float(((ds == dy) + 0.5 * (ds == 0))[upper].sum())
+        total += int(upper.sum())
+    return correct / total if total else float("nan")
+
+
+def score_windows(
+    model: ValueModel, raw: Mapping[str, np.ndarray], tokenizer: text_lib.Tokenizer, horizon: int
+) -> dict[str, np.ndarray]:
+    """Trajectory scores of each window's first H+1 frames of the scored view, with the progress
+    gain over them. Returns ``scores``, ``gains`` f32[B] and ``valid`` bool[B] (all H+1 steps valid)."""
+    frames, present = _scored_view(raw, model.cfg)
+    if frames.shape[1] < horizon + 1:
+        raise ValueError(f"batch window: expected T >= horizon + 1 = {horizon + 1}, got {frames.shape[1]}")
+    tokens = tokenizer.encode_batch(list(raw["instruction"]))[0]
+    graphdef, state = nnx.split(model)
+    score = jax.jit(
+        lambda st, f, t: vmap_module(nnx.merge(graphdef, st), lambda m, ff, tt: m.trajectory_score(ff, tt), f, t)
+    )
+    scores = np.asarray(score(state, jnp.asarray(frames[:, : horizon + 1]), jnp.asarray(tokens)))
+    progress = np.asarray(raw["progress"], np.float32)
+    ok = (np.asarray(raw["valid"], bool) & present)[:, : horizon + 1].all(axis=1)
+    return dict(scores=scores, gains=progress[:, horizon] - progress[:, 0], valid=ok)
+
+
+__all__ = [
+    "fake_batch",
+    "pairwise_ranking_accuracy",
+    "score_windows",
+    "spearman",
+    "train_value",
+    "value_loss",
+    "value_pairs",
+]

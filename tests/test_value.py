@@ -1,0 +1,154 @@
+"""Pairwise progress critic: antisymmetry, trajectory score, errors, pair sampling, learning."""
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from flax import nnx
+from hypothesis import given, settings
+from hypothesis import strategies as st
+from hypothesis.extra import numpy as hnp
+
+from dreamsteer_jax.models import text
+from dreamsteer_jax.models import value as V
+from dreamsteer_jax.train import trainer
+from dreamsteer_jax.train import value_train as VT
+
+CFG = V.PRESETS["tiny"]
+S = CFG.image_size
+TOK = text.Tokenizer.from_config(CFG.text)
+MUG = jnp.asarray(TOK.encode("Pick up the mug and place it into the bowl.")[0])
+APPLE = jnp.asarray(TOK.encode("Pick up the apple and place it into the box.")[0])
+images = hnp.arrays(np.uint8, (S, S, 3))
+
+
+@pytest.fixture(scope="module")
+def critic():
+    c = V.ValueCritic(CFG)
+    params = c.init(jax.random.key(0))
+    return c, params, jax.jit(c.progress), jax.jit(c.trajectory_score)
+
+
+@settings(max_examples=25, deadline=None)
+@given(a=images, b=images)
+def test_exactly_antisymmetric_and_zero_on_identical(critic, a, b):
+    _, params, progress, _ = critic
+    ab = float(progress(params, a, b, MUG))
+    ba = float(progress(params, b, a, MUG))
+    assert ab == -ba
+    assert float(progress(params, a, a, MUG)) == 0.0
+    assert -1.0 <= ab <= 1.0
+
+
+def test_instruction_changes_progress(critic):
+    _, params, progress, _ = critic
+    rng = np.random.default_rng(0)
+    a, b = (rng.integers(0, 256, (S, S, 3), dtype=np.uint8) for _ in range(2))
+    assert abs(float(progress(params, a, b, MUG)) - float(progress(params, a, b, APPLE))) > 1e-6
+
+
+def test_trajectory_score_is_sum_of_consecutive_progress(critic):
+    _, params, progress, score = critic
+    frames = np.random.default_rng(1).integers(0, 256, (CFG.max_gap + 1, S, S, 3), dtype=np.uint8)
+    total = float(score(params, frames, MUG))
+    pairwise = sum(float(progress(params, frames[j - 1], frames[j], MUG)) for j in range(1, len(frames)))
+    np.testing.assert_allclose(total, pairwise, atol=1e-5)
+    reversed_total = float(score(params, frames[::-1].copy(), MUG))
+    np.testing.assert_allclose(reversed_total, -total, atol=1e-5)
+    assert float(score(params, np.repeat(frames[:1], 4, 0), MUG)) == 0.0
+
+
+def test_bad_inputs_raise(critic):
+    c, params, _, _ = critic
+    ok = jnp.zeros((S, S, 3), jnp.uint8)
+    with pytest.raises(ValueError, match=rf"image_prev: expected shape \({S}, {S}, 3\), got \(16, 16, 3\)"):
+        c.progress(params, jnp.zeros((16, 16, 3), jnp.uint8), ok, MUG)
+    with pytest.raises(TypeError, match="image_next: expected dtype uint8, got float32"):
+        c.progress(params, ok, jnp.zeros((S, S, 3), jnp.float32), MUG)
+    with pytest.raises(ValueError, match="frames: expected shape"):
+        c.trajectory_score(params, jnp.zeros((1, S, S, 3), jnp.uint8), MUG)
+    with pytest.raises(ValueError, match="instruction_tokens: expected shape"):
+        c.progress(params, ok, ok, MUG[:3])
+
+
+def test_config_validation_and_presets():
+    with pytest.raises(ValueError, match="ValueConfig.label_scale"):
+        dataclasses.replace(CFG, label_scale=0.0)
+    with pytest.raises(ValueError, match="ValueConfig.recon_fraction"):
+        dataclasses.replace(CFG, recon_fraction=1.5)
+    counts = {
+        name: trainer.abstract_param_count(lambda c=c: V.ValueModel(c, rngs=nnx.Rngs(0)))
+        for name, c in V.PRESETS.items()
+    }
+    assert counts["tiny"] < counts["sim"] < counts["paper"]
+
+
+# ----- pairs -------------------------------------------------------------------------------------
+def test_value_pairs_labels_and_gaps():
+    raw = VT.fake_batch(32, 2 * CFG.max_gap + 1, seed=5)
+    raw["view_mask"][0, :, CFG.view_index] = False  # scored view missing -> weight 0
+    pairs = VT.value_pairs(raw, TOK, CFG, np.random.default_rng(0))
+    assert pairs["image_prev"].shape == (32, S, S, 3) and pairs["image_prev"].dtype == np.uint8
+    np.testing.assert_allclose(pairs["label"], np.clip(CFG.label_scale * pairs["gain"], -1, 1))
+    usable = raw["valid"].sum(1) >= 2
+    usable[0] = False
+    np.testing.assert_array_equal(pairs["weight"], usable.astype(np.float32))
+    assert (pairs["gain"][usable] >= 0).all() and (pairs["gain"][usable] > 0).any()  # i < j, progress rises
+    again = VT.value_pairs(raw, TOK, CFG, np.random.default_rng(0))
+    np.testing.assert_array_equal(pairs["label"], again["label"])
+
+
+def test_reconstruct_applied_to_a_fraction():
+    raw = VT.fake_batch(64, 12, seed=6)
+    cfg = dataclasses.replace(CFG, recon_fraction=0.5)
+    plain = VT.value_pairs(raw, TOK, cfg, np.random.default_rng(1))
+    inv = VT.value_pairs(raw, TOK, cfg, np.random.default_rng(1), reconstruct=lambda x: 255 - x)
+    prev_changed = (inv["image_prev"] != plain["image_prev"]).any(axis=(1, 2, 3))
+    next_changed = (inv["image_next"] != plain["image_next"]).any(axis=(1, 2, 3))
+    assert not (prev_changed & ~next_changed).any()  # never the earlier frame alone
+    assert 0.3 < next_changed.mean() < 0.7 and 0.05 < prev_changed.mean() < 0.45
+    np.testing.assert_array_equal(inv["image_next"][next_changed], 255 - plain["image_next"][next_changed])
+    with pytest.raises(ValueError, match="reconstruct: expected uint8"):
+        VT.value_pairs(raw, TOK, cfg, np.random.default_rng(1), reconstruct=lambda x: x.astype(np.float32))
+
+
+def test_pairwise_ranking_accuracy():
+    gains = np.array([0.0, 0.1, 0.2, 0.3])
+    groups = np.zeros(4)
+    assert VT.pairwise_ranking_accuracy(gains * 2, gains, groups) == 1.0
+    assert VT.pairwise_ranking_accuracy(-gains, gains, groups) == 0.0
+    assert VT.pairwise_ranking_accuracy(np.zeros(4), gains, groups) == 0.5
+    # two groups: cross-group pairs are not compared
+    assert VT.pairwise_ranking_accuracy([0, 1, 5, -5], [0, 1, 0, 1], [0, 0, 1, 1]) == 0.5
+    assert np.isnan(VT.pairwise_ranking_accuracy([1, 2, 3, 4], [1, 2, 3, 4], [0, 1, 2, 3]))  # no comparable pair
+    with pytest.raises(ValueError, match="equal lengths"):
+        VT.pairwise_ranking_accuracy([1, 2], [1, 2, 3], [0, 0, 0])
+
+
+@settings(max_examples=30, deadline=None)
+@given(st.lists(st.floats(-5, 5), min_size=2, max_size=12))
+def test_ranking_accuracy_of_scores_against_themselves(xs):
+    xs = np.asarray(xs)
+    acc = VT.pairwise_ranking_accuracy(xs, xs, np.zeros(len(xs)))
+    assert np.isnan(acc) if np.unique(xs).size == 1 else acc == 1.0
+
+
+# ----- learning ----------------------------------------------------------------------------------
+def test_critic_learns_to_rank_synthetic_progress():
+    cfg = dataclasses.replace(CFG, label_scale=4.0)
+    batches = [VT.fake_batch(16, 12, seed=s) for s in range(8)]
+    tcfg = trainer.TrainConfig(
+        steps=200, batch_size=16, lr=2e-3, warmup_steps=10, weight_decay=0.0, log_every=20, ckpt_every=10_000
+    )
+    model, history = VT.train_value(cfg, lambda step: batches[step % 8], tcfg, None, progress=False)
+    assert history[-1]["loss"] < 0.5 * history[0]["loss"], [r["loss"] for r in history]
+    held_out = VT.value_pairs(VT.fake_batch(64, 12, seed=99), TOK, cfg, np.random.default_rng(0))
+    pred = jax.jit(
+        lambda m, a, b, t: VT.vmap_module(m, lambda mm, x, y, z: mm.progress(x, y, z), a, b, t)
+    )(model, held_out["image_prev"], held_out["image_next"], held_out["tokens"])
+    keep = held_out["weight"] > 0
+    rho = VT.spearman(np.asarray(pred)[keep], held_out["gain"][keep])
+    acc = VT.pairwise_ranking_accuracy(np.asarray(pred)[keep], held_out["gain"][keep], np.zeros(keep.sum()))
+    assert rho > 0.5 and acc > 0.7, (rho, acc)
