@@ -1,0 +1,35 @@
+"""Models. ``ModelParams`` binds an NNX module's static graph to its state so that pure
+functions can take ``params`` as one pytree argument (the graph travels as static aux data):
+
+    params = ModelParams.of(module)            # nnx.split once
+    jax.jit(lambda p, x: p.merge()(x))(params, x)
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import flax.struct
+import jax
+import numpy as np
+from flax import nnx
+
+
+@flax.struct.dataclass
+class ModelParams:
+    """(graphdef, state) of an NNX module as a pytree whose only leaves are the state's arrays."""
+
+    graphdef: Any = flax.struct.field(pytree_node=False)
+    state: nnx.State
+
+    @classmethod
+    def of(cls, module: nnx.Module) -> "ModelParams":
+        graphdef, state = nnx.split(module)
+        return cls(graphdef=graphdef, state=state)
+
+    def merge(self) -> nnx.Module:
+        return nnx.merge(self.graphdef, self.state)
+
+    def num_params(self) -> int:
+        """Scalar count of the ``nnx.Param`` entries."""
+        return int(sum(np.prod(np.shape(x)) for x in jax.tree.leaves(self.state.filter(nnx.Param))))
