@@ -1,0 +1,1 @@
+"""Evaluation: closed-loop episodes, metrics, reports and videos."""
