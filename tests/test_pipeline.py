@@ -1,0 +1,115 @@
+"""The one-jit steering step on the tiny preset with random weights."""
+
+import chex
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from dreamsteer_jax.models import policy as policy_lib, text as text_lib, value as value_lib, vision as vision_lib
+from dreamsteer_jax.models import world_model as wm_lib
+from dreamsteer_jax.steer.candidates import SOURCE_PRIMITIVE
+from dreamsteer_jax.steer.pipeline import METHODS, SteerParams, SteerSystem, make_steer, method_config
+from dreamsteer_jax.types import Observation
+
+
+@pytest.fixture(scope="module")
+def system_and_params():
+    key = jax.random.key(0)
+    k1, k2, k3, k4 = jax.random.split(key, 4)
+    policy = policy_lib.FlowPolicy(policy_lib.PRESETS["tiny"])
+    vision = vision_lib.ConvTokenizer(vision_lib.PRESETS["tiny"])
+    critic = value_lib.ValueCritic(value_lib.PRESETS["tiny"])
+    params = SteerParams(
+        policy=policy.init(k1), vision=vision.init(k2),
+        world_model=wm_lib.init_world_model(wm_lib.PRESETS["tiny"], k3), value=critic.init(k4),
+    )
+    return SteerSystem(policy=policy, vision=vision, value=critic), params
+
+
+def _obs(seed=0):
+    rng = np.random.default_rng(seed)
+    return Observation(
+        images=jnp.asarray(rng.integers(0, 255, (2, 32, 32, 3), dtype=np.uint8)),
+        view_mask=jnp.ones(2, bool),
+        joint_pos=jnp.asarray([0.0, -0.78, 0.0, -2.35, 0.0, 1.57, 0.78], jnp.float32),
+        ee_pos=jnp.asarray([0.4, 0.0, 0.3], jnp.float32),
+        ee_quat=jnp.asarray([0.0, 1.0, 0.0, 0.0], jnp.float32),
+        gripper_width=jnp.asarray([0.08], jnp.float32),
+    )
+
+
+def _tokens():
+    tok = text_lib.Tokenizer.from_config(text_lib.PRESETS["tiny"])
+    return jnp.asarray(tok.encode("Pick up the red cube and place it into the brown box.")[0])
+
+
+@pytest.fixture(scope="module")
+def full_step(system_and_params):
+    system, _ = system_and_params
+    cfg = method_config("full", return_imagined=True)
+    return cfg, jax.jit(make_steer(system, cfg))
+
+
+def test_full_step_shapes_and_masking(system_and_params, full_step):
+    _, params = system_and_params
+    cfg, steer = full_step
+    out = steer(params, _obs(), _tokens(), jax.random.key(1), jnp.int32(3))
+    c = cfg.num_candidates
+    chex.assert_shape(out.candidates.actions, (c, cfg.horizon, 7))
+    chex.assert_shape(out.scores, (c,))
+    chex.assert_shape(out.imagined, (c, cfg.horizon, 32, 32, 3))
+    assert out.imagined.dtype == jnp.uint8
+    valid = np.asarray(out.candidates.valid)
+    np.testing.assert_array_equal(valid, [True] * 3 + [False] * 2 + [True] * 8)
+    assert np.all(np.isneginf(np.asarray(out.scores)[~valid]))
+    assert valid[int(out.chosen)]
+    assert int(out.chosen) == int(np.argmax(np.asarray(out.scores)))
+    np.testing.assert_array_equal(out.chosen_actions, out.candidates.actions[out.chosen])
+    assert (np.asarray(out.candidates.source)[5:] >= SOURCE_PRIMITIVE).all()
+
+
+def test_traces_once_per_shape(system_and_params, full_step):
+    _, params = system_and_params
+    _, steer = full_step
+    for k in (1, 5, 2):  # the live K is traced: no recompiles
+        steer(params, _obs(k), _tokens(), jax.random.key(k), jnp.int32(k))
+    assert steer._cache_size() == 1
+
+
+def test_vmap_over_envs_matches_single(system_and_params, full_step):
+    _, params = system_and_params
+    _, steer = full_step
+    obs = jax.tree.map(lambda *x: jnp.stack(x), _obs(0), _obs(1))
+    rngs = jax.random.split(jax.random.key(3), 2)
+    tokens = jnp.stack([_tokens(), _tokens()])
+    batched = jax.jit(jax.vmap(steer.__wrapped__ if hasattr(steer, "__wrapped__") else steer,
+                               in_axes=(None, 0, 0, 0, None)))
+    out = batched(params, obs, tokens, rngs, jnp.int32(5))
+    for i in range(2):
+        single = steer(params, jax.tree.map(lambda x: x[i], obs), tokens[i], rngs[i], jnp.int32(5))
+        np.testing.assert_allclose(out.scores[i], single.scores, rtol=1e-4, atol=1e-4)
+        assert int(out.chosen[i]) == int(single.chosen)
+
+
+@pytest.mark.parametrize("method", ["policy", "random", "primitives+steer"])
+def test_stage_swaps(system_and_params, method):
+    system, params = system_and_params
+    cfg = method_config(method)
+    out = jax.jit(make_steer(system, cfg))(params, _obs(), _tokens(), jax.random.key(2), jnp.int32(5))
+    valid = np.asarray(out.candidates.valid)
+    assert valid[:5].all() == METHODS[method]["use_policy"]
+    assert valid[5:].all() == METHODS[method]["use_primitives"]
+    if method == "policy":
+        assert int(out.chosen) == 0
+    else:
+        assert valid[int(out.chosen)]
+
+
+def test_config_errors():
+    with pytest.raises(KeyError, match="method 'best' unknown"):
+        method_config("best")
+    with pytest.raises(ValueError, match="needs scores"):
+        method_config("full", scorer="none")
+    with pytest.raises(ValueError, match="max_samples: expected >= 1, got 0"):
+        method_config("full", max_samples=0)
