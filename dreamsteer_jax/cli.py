@@ -1,0 +1,89 @@
+"""The ``dreamsteer`` command: demo, expert, generate, train, eval.
+
+Each subcommand is a function whose typed arguments tyro turns into flags
+(``dreamsteer <cmd> --help`` lists them). Heavy imports happen inside the commands so that
+``--help`` is instant.
+"""
+
+from __future__ import annotations
+
+import json as json_lib
+import sys
+from typing import Literal, Optional
+
+import tyro
+
+Preset = Literal["tiny", "sim", "paper"]
+Model = Literal["tokenizer", "world-model", "policy", "value"]
+Kind = Literal["expert", "noisy_expert", "play", "primitives"]
+Method = Literal["policy", "policy+steer", "full", "random", "primitives+steer", "oracle_world", "oracle_all"]
+
+
+def demo(preset: Preset = "tiny", episodes: int = 2, out: str = "demo_out", seed: int = 0,
+         checkpoints: Optional[str] = None) -> None:
+    """The main job: steered vs unsteered episodes (or the scripted expert when no checkpoints
+    are bundled for the preset); prints a table and writes a video under ``out``."""
+    from dreamsteer_jax.eval.demo import run_demo
+
+    run_demo(preset=preset, episodes=episodes, out=out, seed=seed, checkpoints=checkpoints)
+
+
+def expert(task: str = "policy_train", episodes: int = 64, seed: int = 0, preset: Preset = "tiny",
+           noise: float = 0.0, objects: Optional[str] = None, json: bool = False) -> None:
+    """Runs the privileged scripted expert; prints success overall and per object."""
+    from dreamsteer_jax.eval.report import print_rate_table
+    from dreamsteer_jax.sim.expert import evaluate_expert
+
+    result = evaluate_expert(task, episodes=episodes, seed=seed, preset=preset, noise=noise, objects=objects)
+    if json:
+        print(json_lib.dumps(result, indent=1))
+    else:
+        print_rate_table(f"expert on {task} ({episodes} episodes, preset {preset})", result)
+
+
+def generate(kind: Kind = "expert", split: str = "policy_train", episodes: int = 64, out: str = "data_out/expert",
+             preset: Preset = "tiny", seed: int = 0, batch: int = 64, objects: Optional[str] = None) -> None:
+    """Runs batched MJX episodes of a data policy and writes a sharded dataset to ``out``."""
+    from dreamsteer_jax.data.generate import generate_dataset
+
+    manifest = generate_dataset(kind=kind, task=split, episodes=episodes, out=out, preset=preset, seed=seed,
+                                batch=batch, objects=objects)
+    print(f"wrote {manifest['episodes']} episodes in {len(manifest['shards'])} shards to {out}")
+
+
+def train(model: tyro.conf.Positional[Model], preset: Preset = "tiny", data: tuple[str, ...] = (),
+          out: str = "runs/model", steps: Optional[int] = None, batch_size: Optional[int] = None,
+          tokenizer: Optional[str] = None, seed: int = 0) -> None:
+    """Trains one component (tokenizer, world-model, policy, value) on dataset folders ``data``.
+    Resumes from the latest checkpoint in ``out``."""
+    from dreamsteer_jax.train.entry import train_component
+
+    train_component(model, preset=preset, data=list(data), out=out, steps=steps, batch_size=batch_size,
+                    tokenizer=tokenizer, seed=seed)
+
+
+def eval(method: Method = "full", task: str = "heldout_ood", trials: int = 16, preset: Preset = "tiny",  # noqa: A001
+         checkpoints: Optional[str] = None, seed: int = 0, num_samples: int = 5, json: bool = False,
+         out: Optional[str] = None) -> None:
+    """Closed-loop episodes of one method on one task; per-object success with Wilson CIs."""
+    from dreamsteer_jax.eval.closed_loop import evaluate_method
+    from dreamsteer_jax.eval.report import print_rate_table
+
+    result = evaluate_method(method=method, task=task, trials=trials, preset=preset, checkpoints=checkpoints,
+                             seed=seed, num_samples=num_samples, out=out)
+    if json:
+        print(json_lib.dumps(result, indent=1))
+    else:
+        print_rate_table(f"{method} on {task} ({trials} trials, preset {preset})", result)
+
+
+COMMANDS = {"demo": demo, "expert": expert, "generate": generate, "train": train, "eval": eval}
+
+
+def main(argv: list[str] | None = None) -> None:
+    tyro.extras.subcommand_cli_from_dict(COMMANDS, args=sys.argv[1:] if argv is None else argv,
+                                         description=__doc__.splitlines()[0])
+
+
+if __name__ == "__main__":
+    main()
