@@ -265,8 +265,9 @@ def build_render_static(mj_model: mujoco.MjModel, cfg: RenderConfig) -> RenderSt
 
 
 # ----------------------------------------------------------------------------- intersections
-# Each routine: o [..., n, 3] ray origins and d [..., n, 3] unit directions in the geom frames,
-# size [n, 3] -> t [..., n], the nearest hit distance > _T_MIN, +inf on a miss.
+# Layout: component first, geoms next, rays last (long, contiguous: vectorises well on CPU).
+# Each routine: o [3, n, R|1] ray origins and d [3, n, R|1] unit directions in the geom frames,
+# size [3, n, 1] -> t [n, R], the nearest hit distance > _T_MIN, +inf on a miss.
 
 
 def _nearest_root(a, b, c):
@@ -280,56 +281,61 @@ def _nearest_root(a, b, c):
     return jnp.where(ok & (t > _T_MIN), t, jnp.inf)
 
 
+def _safe(x):
+    """x with |x| >= _TINY (a +0 direction then puts box slabs and plane hits at infinity)."""
+    return jnp.where(jnp.abs(x) > _TINY, x, _TINY)
+
+
 def _hit_plane(o, d, size):
-    dz = jnp.where(jnp.abs(d[..., 2]) > _TINY, d[..., 2], _TINY)
-    t = -o[..., 2] / dz
-    p = o + t[..., None] * d
+    t = -o[2] / _safe(d[2])
     # A zero half-size means infinite along that axis, as MuJoCo draws planes.
-    inside = jnp.all((jnp.abs(p[..., :2]) <= size[:, :2]) | (size[:, :2] <= 0), axis=-1)
-    return jnp.where(inside & (t > _T_MIN), t, jnp.inf)
+    inside = [(jnp.abs(o[k] + t * d[k]) <= size[k]) | (size[k] <= 0) for k in (0, 1)]
+    return jnp.where(inside[0] & inside[1] & (t > _T_MIN), t, jnp.inf)
 
 
 def _hit_ellipsoid(o, d, size):
     os, ds = o / size, d / size
-    return _nearest_root(jnp.sum(ds * ds, -1), jnp.sum(os * ds, -1), jnp.sum(os * os, -1) - 1.0)
+    return _nearest_root(jnp.sum(ds * ds, 0), jnp.sum(os * ds, 0), jnp.sum(os * os, 0) - 1.0)
 
 
 def _hit_tube(o, d, radius, half_len):
     """Side of a z-aligned cylinder of finite length (no caps)."""
-    a = d[..., 0] ** 2 + d[..., 1] ** 2
-    b = o[..., 0] * d[..., 0] + o[..., 1] * d[..., 1]
-    c = o[..., 0] ** 2 + o[..., 1] ** 2 - radius**2
+    a = d[0] ** 2 + d[1] ** 2
+    b = o[0] * d[0] + o[1] * d[1]
+    c = o[0] ** 2 + o[1] ** 2 - radius**2
     t = _nearest_root(a, b, c)
-    z = o[..., 2] + jnp.where(jnp.isfinite(t), t, 0.0) * d[..., 2]
+    z = o[2] + jnp.where(jnp.isfinite(t), t, 0.0) * d[2]
     return jnp.where(jnp.abs(z) <= half_len, t, jnp.inf)
 
 
 def _hit_capsule(o, d, size):
-    r, hl = size[:, 0], size[:, 1]
+    r, hl = size[0], size[1]
     t = _hit_tube(o, d, r, hl)
-    dd = jnp.sum(d * d, -1)
-    for sign in (-1.0, 1.0):
-        oc = o.at[..., 2].add(-sign * hl)
-        t = jnp.minimum(t, _nearest_root(dd, jnp.sum(oc * d, -1), jnp.sum(oc * oc, -1) - r * r))
+    dd, od = jnp.sum(d * d, 0), jnp.sum(o * d, 0)
+    oo = jnp.sum(o * o, 0)
+    for sign in (-1.0, 1.0):  # end spheres at z = sign * hl: shift o by -sign * hl along z
+        b = od - sign * hl * d[2]
+        c = oo - 2.0 * sign * hl * o[2] + hl * hl - r * r
+        t = jnp.minimum(t, _nearest_root(dd, b, c))
     return t
 
 
 def _hit_cylinder(o, d, size):
-    r, hl = size[:, 0], size[:, 1]
+    r, hl = size[0], size[1]
     t = _hit_tube(o, d, r, hl)
-    inv_dz = 1.0 / jnp.where(jnp.abs(d[..., 2]) > _TINY, d[..., 2], _TINY)
+    inv_dz = 1.0 / _safe(d[2])
     for sign in (-1.0, 1.0):
-        tc = (sign * hl - o[..., 2]) * inv_dz
-        rho2 = (o[..., 0] + tc * d[..., 0]) ** 2 + (o[..., 1] + tc * d[..., 1]) ** 2
+        tc = (sign * hl - o[2]) * inv_dz
+        rho2 = (o[0] + tc * d[0]) ** 2 + (o[1] + tc * d[1]) ** 2
         t = jnp.minimum(t, jnp.where((rho2 <= r * r) & (tc > _T_MIN), tc, jnp.inf))
     return t
 
 
 def _hit_box(o, d, size):
-    inv = 1.0 / jnp.where(jnp.abs(d) > _TINY, d, _TINY)  # +0 direction: slabs at +-inf, as intended
+    inv = 1.0 / _safe(d)
     t1, t2 = (-size - o) * inv, (size - o) * inv
-    t_near = jnp.max(jnp.minimum(t1, t2), -1)
-    t_far = jnp.min(jnp.maximum(t1, t2), -1)
+    t_near = jnp.max(jnp.minimum(t1, t2), 0)
+    t_far = jnp.min(jnp.maximum(t1, t2), 0)
     t = jnp.where(t_near > _T_MIN, t_near, t_far)
     return jnp.where((t_far >= t_near) & (t > _T_MIN), t, jnp.inf)
 
@@ -403,29 +409,29 @@ def _gather_geoms(static: RenderStatic, geom_xpos, geom_xmat, geom_rgba) -> _Geo
 
 
 def _rotate_in(geoms: _Geoms, v):
-    """World vectors [R,3] in every geom's frame, [R,N,3], as one [R,3] x [3,3N] matmul."""
-    n = geoms.pos.shape[0]
-    return (v @ geoms.mat.transpose(1, 0, 2).reshape(3, 3 * n)).reshape(-1, n, 3)
+    """World vectors [R,3] in every geom's frame, [3, N, R]."""
+    return jnp.einsum("rj,nji->inr", v, geoms.mat)
 
 
 def _to_local(geoms: _Geoms, points):
-    """World points [R,3] in every geom's frame, [R,N,3]."""
-    offset = jnp.einsum("nji,nj->ni", geoms.mat, geoms.pos) + geoms.center
-    return _rotate_in(geoms, points) - offset
+    """World points [R,3] in every geom's frame, [3, N, R]."""
+    offset = jnp.einsum("nji,nj->in", geoms.mat, geoms.pos) + geoms.center.T
+    return _rotate_in(geoms, points) - offset[:, :, None]
 
 
 def _kind_hits(static: RenderStatic, geoms: _Geoms, o_loc, d_loc):
-    """Per kind: (first geom index, t [R, n_kind]) for rays in the geom frames (broadcast)."""
+    """Per kind: (first geom index, t [n_kind, R]) for rays in the geom frames (broadcast)."""
+    size = geoms.size.T[:, :, None]
     for kind, s, e in static.kind_slices:
-        t = _HIT[kind](o_loc[:, s:e], d_loc[:, s:e], geoms.size[s:e])
-        yield s, jnp.where(geoms.on[s:e], t, jnp.inf)
+        t = _HIT[kind](o_loc[:, s:e], d_loc[:, s:e], size[:, s:e])
+        yield s, jnp.where(geoms.on[s:e, None], t, jnp.inf)
 
 
 def _nearest_hit(static: RenderStatic, geoms: _Geoms, o_loc, d_loc):
     """(t [R], geom index [R]) of the nearest hit; t = +inf on a miss."""
     best_t = best_i = None
     for s, t in _kind_hits(static, geoms, o_loc, d_loc):
-        t_k, i_k = jnp.min(t, -1), jnp.argmin(t, -1) + s
+        t_k, i_k = jnp.min(t, 0), jnp.argmin(t, 0) + s
         if best_t is None:
             best_t, best_i = t_k, i_k
         else:
@@ -468,7 +474,7 @@ def _surface(static: RenderStatic, geoms: _Geoms, idx, point):
 def _in_shadow(static: RenderStatic, geoms: _Geoms, points, light_dir):
     """bool [R]: the ray from each point towards the (directional) light hits a geom."""
     o_loc, d_loc = _to_local(geoms, points), _rotate_in(geoms, light_dir[None])
-    hits = [jnp.any(jnp.isfinite(t), -1) for _, t in _kind_hits(static, geoms, o_loc, d_loc)]
+    hits = [jnp.any(jnp.isfinite(t), 0) for _, t in _kind_hits(static, geoms, o_loc, d_loc)]
     return functools.reduce(jnp.logical_or, hits)
 
 
