@@ -275,8 +275,8 @@ def _nearest_root(a, b, c):
     disc = b * b - a * c
     ok = (disc >= 0) & (a > _TINY)
     s = jnp.sqrt(jnp.maximum(disc, 0.0))
-    a = jnp.where(ok, a, 1.0)
-    t0, t1 = (-b - s) / a, (-b + s) / a
+    inv_a = 1.0 / jnp.where(ok, a, 1.0)
+    t0, t1 = (-b - s) * inv_a, (-b + s) * inv_a
     t = jnp.where(t0 > _T_MIN, t0, t1)
     return jnp.where(ok & (t > _T_MIN), t, jnp.inf)
 
@@ -311,12 +311,11 @@ def _hit_tube(o, d, radius, half_len):
 def _hit_capsule(o, d, size):
     r, hl = size[0], size[1]
     t = _hit_tube(o, d, r, hl)
-    dd, od = jnp.sum(d * d, 0), jnp.sum(o * d, 0)
-    oo = jnp.sum(o * o, 0)
+    od, oo = jnp.sum(o * d, 0), jnp.sum(o * o, 0)
     for sign in (-1.0, 1.0):  # end spheres at z = sign * hl: shift o by -sign * hl along z
         b = od - sign * hl * d[2]
         c = oo - 2.0 * sign * hl * o[2] + hl * hl - r * r
-        t = jnp.minimum(t, _nearest_root(dd, b, c))
+        t = jnp.minimum(t, _nearest_root(1.0, b, c))  # |d| = 1: rotations keep lengths
     return t
 
 
