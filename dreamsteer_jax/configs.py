@@ -59,6 +59,8 @@ class Config:
         if self.value.image_size != size:
             raise ValueError(f"Config {self.name!r}: value.image_size={self.value.image_size}, env renders {size}px")
         self.world_model.matches(self.vision)
+        if self.policy.text != self.value.text:
+            raise ValueError(f"Config {self.name!r}: policy.text and value.text differ; they share instruction tokens")
         if not 1 <= self.execute_steps <= self.steer.horizon:
             raise ValueError(f"Config.execute_steps: expected in [1, {self.steer.horizon}], got {self.execute_steps}")
 

@@ -105,7 +105,7 @@ class SteerSystem:
     vision: ``encode(params, images[V,h,w,3]) -> z[V,P,Dx]``, ``decode(params, z) -> [V,h,w,3]`` in [0,1]
     value:  ``trajectory_score(params, frames[H+1,h,w,3] uint8, tokens) -> scalar``
     env:    ``step(state, action) -> state``, ``observe(state) -> Observation``,
-            ``progress(state) -> scalar`` (only for the oracle scorers)
+            ``privileged(state).progress`` (sim.env.Env; only for the oracle scorers)
     """
 
     policy: Any
@@ -142,7 +142,7 @@ def true_rollouts(env, env_state, actions: Float[Array, "C H 7"], score_view: in
     def one(chunk):
         def body(state, a):
             state = env.step(state, a)
-            return state, (env.observe(state).images[score_view], env.progress(state))
+            return state, (env.observe(state).images[score_view], env.privileged(state).progress)
 
         _, (frames, progress) = jax.lax.scan(body, env_state, chunk)
         return frames, progress
@@ -163,7 +163,7 @@ def score_candidates(system: SteerSystem, cfg: SteerConfig, params: SteerParams,
             raise ValueError(f"scorer {cfg.scorer!r} is an oracle: it needs system.env and env_state")
         frames, progress = true_rollouts(system.env, env_state, cands.actions, cfg.score_view)
         if cfg.scorer == "true_progress":
-            return progress[:, -1] - system.env.progress(env_state), frames
+            return progress[:, -1] - system.env.privileged(env_state).progress, frames
     current = jnp.broadcast_to(obs.images[cfg.score_view], (c, 1, *frames.shape[2:]))
     clips = jnp.concatenate([current, frames], axis=1)  # [C, H+1, h, w, 3]; o_hat[t] = o_t
     scores = jax.vmap(system.value.trajectory_score, in_axes=(None, 0, None))(params.value, clips, tokens)

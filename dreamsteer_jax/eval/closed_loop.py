@@ -1,0 +1,160 @@
+"""Batched closed-loop episodes: steer every ``execute_steps`` control steps, ``lax.scan`` over time.
+
+``make_episode(env, system, steer_cfg, execute_steps)`` returns a pure single-episode function
+``episode(params, rng, tokens_table, num_samples) -> EpisodeResult``; ``run_episodes`` vmaps it
+over environments and jits it once. The episode has ``env.cfg.episode_length // execute_steps``
+steering steps; success and target contact latch in the env state, so a finished episode simply
+keeps running (its result is fixed) instead of branching per environment.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+from typing import Any
+
+import chex
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jaxtyping import Array, Bool, Float, Int, UInt8
+
+from dreamsteer_jax.eval.metrics import rate_row
+from dreamsteer_jax.models import text as text_lib
+from dreamsteer_jax.steer.candidates import SOURCE_PRIMITIVE
+from dreamsteer_jax.steer.pipeline import SteerConfig, SteerParams, SteerSystem, make_steer
+from dreamsteer_jax.steer.primitives import PRIMITIVE_NAMES
+
+
+@chex.dataclass(frozen=True)
+class EpisodeResult:
+    """Per-episode outcome (leading batch axis when vmapped). N = steering steps."""
+
+    success: Bool[Array, ""]
+    contact: Bool[Array, ""]
+    steps_to_success: Int[Array, ""]  # control steps until success latched (episode length if never)
+    final_progress: Float[Array, ""]
+    target_object: Int[Array, ""]
+    chosen_source: Int[Array, "N"]  # candidate source of each steering step's choice
+    scores: Float[Array, "N C"]
+    frames: UInt8[Array, "N h w 3"] | None = None  # scored view at each steering step (record=True)
+    imagined: UInt8[Array, "N C H h w 3"] | None = None
+
+
+def instruction_table(env, tokenizer: text_lib.Tokenizer) -> np.ndarray:
+    """Token ids of every (target object, receptacle) instruction of the env's task:
+    int32 [num_objects, num_receptacles, L], indexed inside jit by the env state."""
+    task = env.task
+    n_obj, n_rec = len(task.object_names), len(task.receptacle_names)
+    table = np.zeros((n_obj, n_rec, tokenizer.max_len), np.int32)
+    for o in range(n_obj):
+        for r in range(n_rec):
+            table[o, r] = tokenizer.encode(task.instruction(o, r))[0]
+    return table
+
+
+def make_episode(env, system: SteerSystem, steer_cfg: SteerConfig, execute_steps: int, record: bool = False):
+    """The single-environment closed-loop episode (pure; vmap over rngs)."""
+    if not 1 <= execute_steps <= steer_cfg.horizon:
+        raise ValueError(f"execute_steps: expected in [1, {steer_cfg.horizon}], got {execute_steps}")
+    # The env rides along in the system: the oracle scorers roll candidates out in it.
+    steer = make_steer(dataclasses.replace(system, env=env), steer_cfg)
+    num_steer_steps = env.cfg.episode_length // execute_steps
+
+    def episode(params: SteerParams, rng: jax.Array, tokens_table: Int[Array, "O R L"],
+                num_samples: Int[Array, ""]) -> EpisodeResult:
+        rng_reset, rng_steer = jax.random.split(rng)
+        state = env.reset(rng_reset)
+        tokens = tokens_table[state.target_object, state.receptacle]
+
+        def steer_step(state, i):
+            obs = env.observe(state)
+            out = steer(params, obs, tokens, jax.random.fold_in(rng_steer, i), num_samples, state)
+
+            def control(s, a):
+                return env.step(s, a), s.success
+
+            state, _ = jax.lax.scan(control, state, out.chosen_actions[:execute_steps])
+            rec = dict(source=out.candidates.source[out.chosen], scores=out.scores, success=state.success)
+            if record:
+                rec.update(frame=obs.images[steer_cfg.score_view], imagined=out.imagined)
+            return state, rec
+
+        state, rec = jax.lax.scan(steer_step, state, jnp.arange(num_steer_steps))
+        first = jnp.argmax(rec["success"])
+        steps = jnp.where(rec["success"].any(), (first + 1) * execute_steps, num_steer_steps * execute_steps)
+        return EpisodeResult(
+            success=state.success, contact=state.contact, steps_to_success=steps.astype(jnp.int32),
+            final_progress=env.privileged(state).progress, target_object=state.target_object,
+            chosen_source=rec["source"], scores=rec["scores"],
+            frames=rec.get("frame"), imagined=rec.get("imagined"),
+        )
+
+    return episode
+
+
+def run_episodes(env, system: SteerSystem, params: SteerParams, steer_cfg: SteerConfig, execute_steps: int,
+                 tokenizer: text_lib.Tokenizer, num_episodes: int, seed: int = 0, num_samples: int | None = None,
+                 batch: int = 256, record: bool = False) -> EpisodeResult:
+    """Runs ``num_episodes`` episodes, ``batch`` environments at a time (one compile); numpy results."""
+    num_samples = steer_cfg.max_samples if num_samples is None else num_samples
+    if not 1 <= num_samples <= steer_cfg.max_samples:
+        raise ValueError(f"num_samples: expected in [1, {steer_cfg.max_samples}], got {num_samples}")
+    table = jnp.asarray(instruction_table(env, tokenizer))
+    episode = make_episode(env, system, steer_cfg, execute_steps, record)
+    run = jax.jit(jax.vmap(episode, in_axes=(None, 0, None, None)))
+    rngs = jax.random.split(jax.random.key(seed), num_episodes)
+    outs = []
+    for start in range(0, num_episodes, batch):
+        chunk = rngs[start:start + batch]
+        pad = batch - chunk.shape[0] if num_episodes > batch else 0
+        if pad:
+            chunk = jnp.concatenate([chunk, rngs[:pad]])
+        res = jax.device_get(run(params, chunk, table, jnp.int32(num_samples)))
+        outs.append(jax.tree.map(lambda x: x[: batch - pad], res))
+    return jax.tree.map(lambda *x: np.concatenate(x), *outs)
+
+
+def source_name(source: int, max_samples: int) -> str:
+    if source >= SOURCE_PRIMITIVE:
+        return PRIMITIVE_NAMES[source - SOURCE_PRIMITIVE]
+    return "policy"
+
+
+def summarize(env, result: EpisodeResult, metric: str = "success") -> dict[str, Any]:
+    """Overall and per-object rates (Wilson CIs) plus the chosen-source histogram."""
+    hits = np.asarray(getattr(result, metric))
+    objs = np.asarray(result.target_object)
+    names = env.task.object_names
+    per_object = {names[o]: rate_row(int(hits[objs == o].sum()), int((objs == o).sum())) for o in np.unique(objs)}
+    src = np.asarray(result.chosen_source).ravel()
+    hist = {"policy": int((src < SOURCE_PRIMITIVE).sum())}
+    hist.update({n: int((src == SOURCE_PRIMITIVE + i).sum()) for i, n in enumerate(PRIMITIVE_NAMES)})
+    return {
+        "metric": metric,
+        "overall": rate_row(int(hits.sum()), hits.size),
+        "per_object": per_object,
+        "mean_steps_to_success": float(np.asarray(result.steps_to_success)[hits].mean()) if hits.any() else None,
+        "mean_final_progress": float(np.asarray(result.final_progress).mean()),
+        "chosen_source": hist,
+    }
+
+
+def evaluate_method(method: str, task: str, trials: int, preset: str, checkpoints: str | None = None, seed: int = 0,
+                    num_samples: int = 5, out: str | None = None, batch: int = 256) -> dict[str, Any]:
+    """``dreamsteer eval``: loads the bundle, runs ``trials`` episodes of ``method`` on ``task``."""
+    from dreamsteer_jax.bundle import load_bundle
+    from dreamsteer_jax.sim.env import make_env
+    from dreamsteer_jax.steer.pipeline import method_config
+
+    cfg, system, params = load_bundle(checkpoints, preset)
+    steer_cfg = method_config(method, max_samples=max(num_samples, 1))
+    env = make_env(task, cfg.env)
+    tokenizer = text_lib.Tokenizer.from_config(cfg.policy.text)
+    t0 = time.time()
+    result = run_episodes(env, system, params, steer_cfg, cfg.execute_steps, tokenizer, trials, seed,
+                          num_samples, batch=min(batch, trials))
+    metric = "contact" if task.startswith("instruction_following") else "success"
+    summary = summarize(env, result, metric)
+    summary.update(method=method, task=task, wall_s=time.time() - t0)
+    return summary
