@@ -136,19 +136,24 @@ def test_ranking_accuracy_of_scores_against_themselves(xs):
 
 
 # ----- learning ----------------------------------------------------------------------------------
-def test_critic_learns_to_rank_synthetic_progress():
+def test_critic_learns_to_rank_named_object_progress():
+    """Toy episodes move either the named cube (progress rises) or a distractor of another colour
+    (progress stays 0), so ranking held-out pairs needs the instruction."""
     cfg = dataclasses.replace(CFG, label_scale=4.0)
-    batches = [VT.fake_batch(16, 12, seed=s) for s in range(8)]
+    batches = [VT.fake_batch(16, 12, seed=s, distractor_prob=0.4) for s in range(8)]
     tcfg = trainer.TrainConfig(
         steps=200, batch_size=16, lr=2e-3, warmup_steps=10, weight_decay=0.0, log_every=20, ckpt_every=10_000
     )
     model, history = VT.train_value(cfg, lambda step: batches[step % 8], tcfg, None, progress=False)
     assert history[-1]["loss"] < 0.5 * history[0]["loss"], [r["loss"] for r in history]
-    held_out = VT.value_pairs(VT.fake_batch(64, 12, seed=99), TOK, cfg, np.random.default_rng(0))
+    held_out = VT.value_pairs(VT.fake_batch(128, 12, seed=99, distractor_prob=0.5), TOK, cfg, np.random.default_rng(0))
     pred = jax.jit(
         lambda m, a, b, t: VT.vmap_module(m, lambda mm, x, y, z: mm.progress(x, y, z), a, b, t)
     )(model, held_out["image_prev"], held_out["image_next"], held_out["tokens"])
-    keep = held_out["weight"] > 0
-    rho = VT.spearman(np.asarray(pred)[keep], held_out["gain"][keep])
-    acc = VT.pairwise_ranking_accuracy(np.asarray(pred)[keep], held_out["gain"][keep], np.zeros(keep.sum()))
+    pred, gain, keep = np.asarray(pred), held_out["gain"], held_out["weight"] > 0
+    rho = VT.spearman(pred[keep], gain[keep])
+    acc = VT.pairwise_ranking_accuracy(pred[keep], gain[keep], np.zeros(keep.sum()))
     assert rho > 0.5 and acc > 0.7, (rho, acc)
+    moved = keep & (held_out["image_prev"] != held_out["image_next"]).any(axis=(1, 2, 3))
+    named, distractor = pred[moved & (gain > 0)].mean(), pred[moved & (gain == 0)].mean()
+    assert named > distractor + 0.2, (named, distractor)

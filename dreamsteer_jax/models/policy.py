@@ -118,9 +118,9 @@ class PolicyConfig:
                 raise ValueError(f"PolicyConfig.{name}: expected >= 1, got {getattr(self, name)}")
         if self.num_layers < 1:
             raise ValueError(f"PolicyConfig.num_layers: expected >= 1, got {self.num_layers}")
-        if self.width % self.num_heads:
+        if self.width % self.num_heads or self.width % 2:
             raise ValueError(
-                f"PolicyConfig.width: expected a multiple of num_heads={self.num_heads}, got {self.width}"
+                f"PolicyConfig.width: expected an even multiple of num_heads={self.num_heads}, got {self.width}"
             )
         if len(self.enc_channels) != len(self.enc_strides):
             raise ValueError(

@@ -182,7 +182,7 @@ class Tokenizer:
 
     def encode_batch(self, texts: Sequence[str]) -> tuple[np.ndarray, np.ndarray]:
         """A batch of instructions -> (ids int32[B, L], mask bool[B, L])."""
-        pairs = [self.encode(str(t) if isinstance(t, np.str_) else t) for t in texts]
+        pairs = [self.encode(t) for t in texts]
         if not pairs:
             return np.zeros((0, self.max_len), np.int32), np.zeros((0, self.max_len), bool)
         ids, masks = zip(*pairs)

@@ -45,9 +45,9 @@ class ValueConfig:
     """Critic sizes and its training-pair recipe.
 
     ``label_scale``: label = clip(label_scale * (progress_j - progress_i), -1, 1). Progress runs
-    0 -> 1 over a whole scripted episode of roughly 60-120 control steps, so a chunk (H = 10
-    steps) gains about 0.08-0.17; a scale of 6 maps that to ~0.5-1 and saturates only for gaps
-    beyond about two chunks.
+    0 -> 1 over a whole episode; ASSUMING scripted episodes of roughly 60-120 control steps, a
+    chunk (H = 10 steps) gains about 0.08-0.17, and a scale of 6 maps that to ~0.5-1, saturating
+    only for gaps beyond about two chunks. Re-tune it to the generated data's episode lengths.
     """
 
     image_size: int = 32

@@ -25,7 +25,7 @@ from flax import nnx
 
 from dreamsteer_jax.models import text as text_lib
 from dreamsteer_jax.models.encoders import vmap_module
-from dreamsteer_jax.models.policy import PROPRIO_DIM, FlowPolicyModel, PolicyConfig
+from dreamsteer_jax.models.policy import FlowPolicyModel, PolicyConfig
 from dreamsteer_jax.train import checkpoint as ckpt
 from dreamsteer_jax.train import trainer
 from dreamsteer_jax.types import Observation
@@ -63,7 +63,7 @@ def fake_batch(
     for _ in range(batch_size):
         named, other = rng.choice(len(colors), size=2, replace=False)
         moves_named = rng.random() >= distractor_prob
-        starts = rng.uniform(0.15, 0.85, size=(2, 2)) * np.array([[1.0, 0.5], [1.0, 0.5]])
+        starts = np.stack([rng.uniform(0.15, 0.85, 2), rng.uniform(0.1, 0.45, 2)], axis=-1)  # [cube, xy]
         goal = np.array([0.8, 0.8])
         frac = np.clip(t_ep, 0.0, 1.0)
         path = starts[None, :, :].repeat(len(t_ep), 0)
@@ -176,7 +176,6 @@ def action_stats(examples: list[Mapping[str, np.ndarray]]) -> dict[str, np.ndarr
         [np.concatenate([e[k] for e in examples])[w] for k in ("joint_pos", "ee_pos", "ee_quat", "gripper_width")],
         axis=-1,
     )
-    assert proprio.shape[-1] == PROPRIO_DIM
     return dict(
         action_mean=chunks.mean(0), action_std=chunks.std(0),
         proprio_mean=proprio.mean(0), proprio_std=proprio.std(0),
