@@ -121,3 +121,12 @@ def test_encoder_rejects_bad_tokens(encoder):
         model(jnp.zeros((CFG.max_len + 1,), jnp.int32))
     with pytest.raises(TypeError, match="instruction_tokens: expected an integer dtype"):
         model(jnp.zeros((CFG.max_len,), jnp.float32))
+
+
+def test_catalogue_names_and_task_instructions_have_no_unknown_words():
+    catalogue = pytest.importorskip("dreamsteer_jax.sim.catalogue")
+    cat = catalogue.load_catalogue()
+    procedural = catalogue.procedural_objects(cat, seed=0)
+    for spec in (*cat.objects, *cat.receptacles, *procedural):
+        ids, mask = TOK.encode(text.format_instruction(spec.display_name, "bowl"))
+        assert (ids[mask] != text.UNK_ID).all(), spec.display_name

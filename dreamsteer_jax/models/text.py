@@ -11,10 +11,11 @@ Normalisation: lower-case; every run of characters outside ``[a-z0-9]`` is a wor
 to ``UNK_ID`` (never an error). An instruction with no words, or with more than ``max_len``
 words, raises ``ValueError`` naming the instruction, the limit and its length.
 
-The vocabulary is FIXED (``VOCAB``: specials, the instruction template, object and receptacle
-names, common words) so that token ids, and hence trained embeddings, stay valid across runs.
-``extra_words`` may extend it for a new catalogue, at the price of a new model (ids shift only
-for the extra words, which are appended).
+The vocabulary is FIXED (``VOCAB``: specials, common words including the instruction template,
+object, receptacle and attribute words; it covers every name in ``sim/assets/objects.json``) so
+that token ids, and hence trained embeddings, stay valid across runs. Once checkpoints exist,
+extend it only through ``extra_words``, which are appended after ``VOCAB`` (existing ids keep
+their meaning; the new words need a retrained model to mean anything).
 
 Device side, ``TextEncoder``: ids int32[L] -> float32[Dt]: token + position embeddings, a few
 pre-LN transformer layers with a key-padding mask (0 layers = bag of positioned words), masked
@@ -50,7 +51,8 @@ OBJECT_WORDS = (
     "pear", "peach", "plum", "carrot", "marker", "pen", "toy", "duck", "brick", "cracker", "sugar",
     "soup", "spam", "soda", "jar", "lid", "spoon", "fork", "knife", "book", "remote", "mouse",
     "stapler", "scissors", "battery", "dice", "die", "ring", "puck", "cuboid", "capsule", "stick",
-    "bar", "box", "boxes", "object", "item", "thing",
+    "bar", "box", "boxes", "object", "item", "thing", "brush", "police", "car", "truck", "whiteboard",
+    "board", "disk", "disc", "roll", "cap", "sponges",
 )
 RECEPTACLE_WORDS = (
     "bowl", "bin", "basket", "tray", "plate", "dish", "drawer", "container", "pot", "pan",
