@@ -18,6 +18,7 @@ from dreamsteer_jax.models import world_model as wm_lib
 from dreamsteer_jax.sim import env as env_lib
 from dreamsteer_jax.steer.pipeline import SteerConfig
 from dreamsteer_jax.train import trainer, wm_losses
+from dreamsteer_jax.types import VIEWS
 
 PRESET_NAMES = ("tiny", "sim", "paper")
 
@@ -47,7 +48,8 @@ class Config:
     execute_steps: int = 5  # control steps executed per steering step (method.md)
 
     def __post_init__(self):
-        views = len(self.env.render.views)
+        # env.observe always returns every view of types.VIEWS (absent ones zero and masked)
+        views = len(VIEWS)
         size = self.env.render.height
         for part, n, s in (("vision", self.vision.num_views, self.vision.image_size),
                            ("policy", self.policy.num_views, self.policy.image_size)):

@@ -30,8 +30,8 @@ def system_and_params():
 def _obs(seed=0):
     rng = np.random.default_rng(seed)
     return Observation(
-        images=jnp.asarray(rng.integers(0, 255, (2, 32, 32, 3), dtype=np.uint8)),
-        view_mask=jnp.ones(2, bool),
+        images=jnp.asarray(rng.integers(0, 255, (3, 32, 32, 3), dtype=np.uint8)),
+        view_mask=jnp.asarray([True, False, True]),
         joint_pos=jnp.asarray([0.0, -0.78, 0.0, -2.35, 0.0, 1.57, 0.78], jnp.float32),
         ee_pos=jnp.asarray([0.4, 0.0, 0.3], jnp.float32),
         ee_quat=jnp.asarray([0.0, 1.0, 0.0, 0.0], jnp.float32),

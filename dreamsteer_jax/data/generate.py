@@ -1,0 +1,111 @@
+"""``dreamsteer generate``: batched MJX episodes of a data policy, written as a sharded dataset.
+
+Data kinds (sim.expert.POLICIES): ``expert`` (deterministic scripted expert), ``noisy_expert``
+(successes and near-misses), ``play`` (smooth random motions with gripper toggles near the
+objects) and ``primitives`` (chunks of the 8 steering primitives). ``play`` and ``primitives`` give
+the broad, partly failing interaction data a world model needs.
+
+Each control step t records the observation at t, the Cartesian delta action executed from t to
+t+1 (clipped to the env's bounds, as the env executes it), the joint targets the env reached for,
+privileged progress and the success predicate. An episode is kept ``tail_steps`` steps past its
+first success and masked (``valid=False``) after that, so datasets do not fill up with idling.
+"""
+
+from __future__ import annotations
+
+import time
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from tqdm.auto import tqdm
+
+from dreamsteer_jax.data.shards import ShardWriter, read_manifest
+from dreamsteer_jax.sim import expert as expert_lib
+from dreamsteer_jax.sim.env import Env, make_env
+
+TAIL_STEPS = 10
+
+
+def executed_action(env: Env, action: jax.Array) -> jax.Array:
+    """The action as the env executes it: translation clipped per axis, rotation-vector norm
+    capped, gripper in [0, 1], non-finite entries zeroed (mirrors ``Env.cartesian_target``)."""
+    cfg = env.cfg
+    a = jnp.nan_to_num(action.astype(jnp.float32))
+    dp = jnp.clip(a[:3], -cfg.max_translation, cfg.max_translation)
+    drot = a[3:6] * jnp.minimum(1.0, cfg.max_rotation / jnp.maximum(jnp.linalg.norm(a[3:6]), 1e-9))
+    return jnp.concatenate([dp, drot, jnp.clip(a[6:7], 0.0, 1.0)])
+
+
+def make_recorder(env: Env, kind: str, noise_scale: float = 1.0, steps: int | None = None):
+    """A pure single-episode recorder ``record(rng) -> dict of per-step arrays [T, ...]``."""
+    policy = expert_lib.POLICIES[kind] if kind in expert_lib.POLICIES else None
+    if policy is None:
+        raise KeyError(f"data kind {kind!r} unknown; valid: {sorted(expert_lib.POLICIES)}")
+    noise = expert_lib.policy_noise(kind, noise_scale)
+    steps = int(steps or env.cfg.episode_length)
+
+    def record(rng):
+        state = env.reset(rng)
+
+        def body(s, t):
+            obs = env.observe(s)
+            priv = env.privileged(s)
+            a = executed_action(env, policy(env, s, jax.random.fold_in(rng, t), noise))
+            s_next = env.step(s, a)
+            rec = dict(images=obs.images, view_mask=obs.view_mask, joint_pos=obs.joint_pos, ee_pos=obs.ee_pos,
+                       ee_quat=obs.ee_quat, gripper_width=obs.gripper_width, actions=a,
+                       joint_targets=s_next.joint_target, progress=priv.progress, success=priv.success)
+            return s_next, rec
+
+        final, rec = jax.lax.scan(body, state, jnp.arange(steps))
+        t = jnp.arange(steps)
+        first = jnp.where(rec["success"].any(), jnp.argmax(rec["success"]), steps)
+        rec["valid"] = t <= first + TAIL_STEPS
+        last = jnp.sum(rec["valid"]) - 1  # no next frame after the last valid step: zero its action
+        rec["actions"] = rec["actions"].at[last].set(0.0)
+        rec["episode_success"] = final.success | rec["success"].any()
+        rec["target_object"] = state.target_object
+        rec["receptacle"] = state.receptacle
+        rec["object_id"] = env.catalogue_id(state).astype(jnp.int32)
+        return rec
+
+    return record
+
+
+def generate_dataset(kind: str, task: str, episodes: int, out: str, preset: str = "tiny", seed: int = 0,
+                     batch: int = 64, objects: str | None = None, noise_scale: float = 1.0,
+                     progress: bool = True) -> dict[str, Any]:
+    """Runs ``episodes`` episodes in batches of ``batch`` environments and writes one shard per batch."""
+    from dreamsteer_jax.sim.catalogue import load_catalogue
+
+    if episodes < 1 or batch < 1:
+        raise ValueError(f"generate: episodes and batch must be >= 1, got {episodes} and {batch}")
+    env = make_env(task, preset, load_catalogue(objects) if objects else None)
+    record = jax.jit(jax.vmap(make_recorder(env, kind, noise_scale)))
+    batch = min(batch, episodes)
+    writer = ShardWriter(out, config={"kind": kind, "task": task, "preset": preset, "seed": seed,
+                                      "noise_scale": noise_scale, "control_dt": env.cfg.control_dt,
+                                      "views": list(env.cfg.render.views), "object_names": list(env.object_names)})
+    keys = jax.random.split(jax.random.key(seed), episodes)
+    t0 = time.time()
+    for start in tqdm(range(0, episodes, batch), desc=f"generate {kind}/{task}", disable=not progress):
+        chunk = keys[start:start + batch]
+        n = chunk.shape[0]
+        if n < batch:  # one compiled shape: pad with repeats, drop them after
+            chunk = jnp.concatenate([chunk, keys[: batch - n]])
+        rec = jax.device_get(record(chunk))
+        rec = {k: np.asarray(v)[:n] for k, v in rec.items()}
+        arrays = {k: rec[k] for k in ("images", "view_mask", "joint_pos", "ee_pos", "ee_quat", "gripper_width",
+                                      "actions", "joint_targets", "progress", "success", "valid")}
+        arrays = {k: v.astype(np.float32) if v.dtype == np.float64 else v for k, v in arrays.items()}
+        arrays["object_id"] = rec["object_id"]
+        arrays["episode_success"] = rec["episode_success"].astype(bool)
+        meta = [{"instruction": env.task.instruction(int(o), int(r)), "task": task, "kind": kind,
+                 "object": env.object_names[int(o)]}
+                for o, r in zip(rec["target_object"], rec["receptacle"])]
+        writer.add(arrays, meta)
+    manifest = read_manifest(out)
+    manifest["wall_s"] = time.time() - t0
+    return manifest
