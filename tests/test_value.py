@@ -157,3 +157,20 @@ def test_critic_learns_to_rank_named_object_progress():
     moved = keep & (held_out["image_prev"] != held_out["image_next"]).any(axis=(1, 2, 3))
     named, distractor = pred[moved & (gain > 0)].mean(), pred[moved & (gain == 0)].mean()
     assert named > distractor + 0.2, (named, distractor)
+
+
+def test_tokenizer_reconstruct_uses_the_scored_slot():
+    class ShiftTokenizer:  # VisualTokenizer stand-in: view v's decode brightens by 10 * v
+        def encode(self, params, images):
+            return images.astype(jnp.float32) / 255.0
+
+        def decode(self, params, z):
+            return z + params * jnp.arange(z.shape[0])[:, None, None, None]
+
+    images = np.random.default_rng(2).integers(0, 200, (5, S, S, 3), dtype=np.uint8)
+    rec = VT.tokenizer_reconstruct(ShiftTokenizer(), jnp.float32(10.0 / 255.0), num_views=3, view_index=1)
+    out = rec(images)
+    assert out.dtype == np.uint8 and out.shape == images.shape
+    np.testing.assert_array_equal(out, images + 10)
+    with pytest.raises(ValueError, match="view_index"):
+        VT.tokenizer_reconstruct(ShiftTokenizer(), 0.0, num_views=2, view_index=2)

@@ -15,6 +15,9 @@ tokenizer. With ``reconstruct(images uint8[N, h, w, 3]) -> uint8[N, h, w, 3]`` g
 ``recon_fraction`` share of the pairs is passed through it: half of those in both frames, half
 in the later frame only (the deployment case j = 1: a real o_t next to an imagined o_t+1).
 
+``tokenizer_reconstruct(vision, vision_params, V)`` builds that function from the frozen visual
+tokenizer (``models.vision.VisualTokenizer`` protocol).
+
 Evaluation: ``spearman`` (re-exported from ``eval.metrics``), ``pairwise_ranking_accuracy`` and
 ``score_windows`` (trajectory scores of H+1-frame windows against their progress gains).
 """
@@ -61,6 +64,22 @@ def _apply_reconstruct(reconstruct: Reconstruct, images: np.ndarray) -> np.ndarr
             f"reconstruct: expected uint8 images of shape {images.shape}, got {out.dtype} {out.shape}"
         )
     return out
+
+
+def tokenizer_reconstruct(vision, vision_params, num_views: int, view_index: int = 0) -> Reconstruct:
+    """A ``reconstruct`` for ``train_value`` from a frozen ``models.vision.VisualTokenizer``:
+    each frame is placed in all ``num_views`` view slots (the tokenizer takes whole frames),
+    encoded, decoded, and the ``view_index`` slot is returned as uint8. Jitted; host in/out."""
+    if not 0 <= view_index < num_views:
+        raise ValueError(f"view_index: expected in [0, {num_views}), got {view_index}")
+
+    def one(image: jax.Array) -> jax.Array:
+        views = jnp.broadcast_to(image, (num_views, *image.shape))
+        decoded = vision.decode(vision_params, vision.encode(vision_params, views))[view_index]
+        return jnp.clip(jnp.round(decoded * 255.0), 0, 255).astype(jnp.uint8)
+
+    batched = jax.jit(jax.vmap(one))
+    return lambda images: np.asarray(batched(jnp.asarray(images)))
 
 
 def value_pairs(
@@ -198,6 +217,7 @@ __all__ = [
     "pairwise_ranking_accuracy",
     "score_windows",
     "spearman",
+    "tokenizer_reconstruct",
     "train_value",
     "value_loss",
     "value_pairs",
