@@ -92,11 +92,11 @@ def test_observation_encoded_once_per_call(policy, monkeypatch):
 
 def test_masked_view_is_ignored(policy):
     _, params, sample = policy
-    mask = jnp.asarray([True, False])
+    mask = jnp.ones((CFG.num_views,), bool).at[1].set(False)
     a = make_obs(view_mask=mask)
     other = a.images.at[1].set(255 - a.images[1])
     b = make_obs(view_mask=mask, images=other)
-    c = make_obs(view_mask=jnp.ones(2, bool), images=other)
+    c = make_obs(view_mask=jnp.ones((CFG.num_views,), bool), images=other)
     ra = sample(params, a, TOKENS, jax.random.key(3), K=2)
     np.testing.assert_allclose(ra, sample(params, b, TOKENS, jax.random.key(3), K=2), atol=1e-6)
     assert float(jnp.abs(ra - sample(params, c, TOKENS, jax.random.key(3), K=2)).max()) > 1e-4
@@ -105,9 +105,9 @@ def test_masked_view_is_ignored(policy):
 @pytest.mark.parametrize(
     "override, exc, match",
     [
-        (dict(images=jnp.zeros((2, 16, 16, 3), jnp.uint8)), ValueError, r"obs.images: expected shape \(2, 32, 32, 3\)"),
-        (dict(images=jnp.zeros((2, 32, 32, 3), jnp.float32)), TypeError, "obs.images: expected dtype uint8"),
-        (dict(view_mask=jnp.ones((3,), bool)), ValueError, r"obs.view_mask: expected shape \(2,\)"),
+        (dict(images=jnp.zeros((3, 16, 16, 3), jnp.uint8)), ValueError, r"obs.images: expected shape \(3, 32, 32, 3\)"),
+        (dict(images=jnp.zeros((3, 32, 32, 3), jnp.float32)), TypeError, "obs.images: expected dtype uint8"),
+        (dict(view_mask=jnp.ones((2,), bool)), ValueError, r"obs.view_mask: expected shape \(3,\)"),
         (dict(joint_pos=jnp.zeros((6,))), ValueError, r"obs.joint_pos: expected shape \(7,\), got \(6,\)"),
         (dict(gripper_width=jnp.zeros(())), ValueError, r"obs.gripper_width: expected shape \(1,\)"),
         (dict(ee_quat=jnp.zeros((4,), jnp.int32)), TypeError, "obs.ee_quat: expected a float dtype"),

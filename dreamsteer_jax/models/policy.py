@@ -99,7 +99,7 @@ class PolicyConfig:
     """Sizes of the flow-matching policy. ``width`` is the token width D of the action expert."""
 
     image_size: int = 32
-    num_views: int = 2
+    num_views: int = 3  # always len(types.VIEWS): absent views are zeros with view_mask False
     horizon: int = 10
     width: int = 64
     enc_channels: tuple[int, ...] = (16, 32, 32)
@@ -149,7 +149,7 @@ PRESETS: dict[str, PolicyConfig] = {
     ),
     "paper": PolicyConfig(
         image_size=224,
-        num_views=2,
+        num_views=3,
         width=1024,
         enc_channels=(64, 128, 256, 512, 512),
         enc_strides=(2, 2, 2, 2, 1),

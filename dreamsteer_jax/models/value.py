@@ -45,9 +45,10 @@ class ValueConfig:
     """Critic sizes and its training-pair recipe.
 
     ``label_scale``: label = clip(label_scale * (progress_j - progress_i), -1, 1). Progress runs
-    0 -> 1 over a whole episode; ASSUMING scripted episodes of roughly 60-120 control steps, a
-    chunk (H = 10 steps) gains about 0.08-0.17, and a scale of 6 maps that to ~0.5-1, saturating
-    only for gaps beyond about two chunks. Re-tune it to the generated data's episode lengths.
+    0 -> 1 over a whole episode; the scripted expert's episodes took 39-50 steps (a 4-episode
+    generated set), about 0.2 progress per chunk (H = 10 steps) on average, up to ~0.5 in the
+    fastest phases; a scale of 3 maps a typical chunk to ~0.6 and saturates only beyond ~0.33.
+    Re-tune it if the generated episodes get much longer or shorter.
     """
 
     image_size: int = 32
@@ -58,7 +59,7 @@ class ValueConfig:
     hidden: int = 64
     text: text_lib.TextConfig = text_lib.PRESETS["tiny"]
     # training pairs
-    label_scale: float = 6.0
+    label_scale: float = 3.0
     max_gap: int = 10  # usual gaps 1..max_gap (= H)
     long_gap_prob: float = 0.2  # else a gap up to the window length
     recon_fraction: float = 0.5  # share of pairs passed through ``reconstruct`` when given

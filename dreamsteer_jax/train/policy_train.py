@@ -39,10 +39,11 @@ def fake_batch(
     batch_size: int,
     window: int,
     image_size: int = 32,
-    num_views: int = 2,
+    num_views: int = 3,
     seed: int = 0,
     episode_len: int = 30,
     distractor_prob: float = 0.0,
+    present: tuple[bool, ...] | None = None,
 ) -> dict[str, np.ndarray]:
     """A window batch with the data contract's keys, shapes and dtypes from a toy 2-D world.
 
@@ -54,7 +55,11 @@ def fake_batch(
     probability ``distractor_prob`` an episode moves the distractor instead and its progress
     stays 0 (an instruction-following failure). Windows start anywhere in the episode, so some
     run past its end (``valid == False``, the last step repeated, as the loader pads).
+    ``present`` (default: all) marks rendered views; absent ones are zeros with view_mask False.
     """
+    present = np.ones(num_views, bool) if present is None else np.asarray(present, bool)
+    if present.shape != (num_views,):
+        raise ValueError(f"present: expected {num_views} flags, got {present.shape}")
     rng = np.random.default_rng([seed, batch_size, window])
     s, colors = image_size, list(_COLORS)
     out: dict[str, list] = {k: [] for k in ("images", "joint_pos", "joint_targets", "ee_pos", "progress", "valid")}
@@ -86,13 +91,14 @@ def fake_batch(
         instructions.append(text_lib.format_instruction(f"{colors[named]} cube", "bowl"))
         object_ids.append(named)
     b = {k: np.stack(v) for k, v in out.items()}
+    b["images"][:, :, ~present] = 0
     b = {k: v.astype(np.float32) if v.dtype == np.float64 else v for k, v in b.items()}
     grip_w = (0.08 * (1.0 - b["joint_targets"][..., 7:])).astype(np.float32)
     actions = np.zeros((batch_size, window, 7), np.float32)
     actions[:, :-1, :3] = np.diff(b["ee_pos"], axis=1)
     actions[..., 6] = b["joint_targets"][..., 7]
     b.update(
-        view_mask=np.ones((batch_size, window, num_views), bool),
+        view_mask=np.broadcast_to(present, (batch_size, window, num_views)).copy(),
         ee_quat=np.tile(np.array([1.0, 0.0, 0.0, 0.0], np.float32), (batch_size, window, 1)),
         gripper_width=grip_w,
         actions=actions,
