@@ -9,7 +9,7 @@ import pytest
 from dreamsteer_jax.models import policy as policy_lib, text as text_lib, value as value_lib, vision as vision_lib
 from dreamsteer_jax.models import world_model as wm_lib
 from dreamsteer_jax.steer.candidates import SOURCE_PRIMITIVE
-from dreamsteer_jax.steer.pipeline import METHODS, SteerParams, SteerSystem, make_steer, method_config
+from dreamsteer_jax.steer.pipeline import METHODS, SteerParams, SteerSystem, make_steer, method, method_config
 from dreamsteer_jax.types import Observation
 
 
@@ -47,14 +47,14 @@ def _tokens():
 @pytest.fixture(scope="module")
 def full_step(system_and_params):
     system, _ = system_and_params
-    cfg = method_config("full", return_imagined=True)
+    cfg, _ = method_config("full", return_imagined=True)
     return cfg, jax.jit(make_steer(system, cfg))
 
 
 def test_full_step_shapes_and_masking(system_and_params, full_step):
     _, params = system_and_params
     cfg, steer = full_step
-    out = steer(params, _obs(), _tokens(), jax.random.key(1), jnp.int32(3))
+    out = steer(params, _obs(), _tokens(), jax.random.key(1), jnp.int32(3), method("full")[1])
     c = cfg.num_candidates
     chex.assert_shape(out.candidates.actions, (c, cfg.horizon, 7))
     chex.assert_shape(out.scores, (c,))
@@ -72,8 +72,9 @@ def test_full_step_shapes_and_masking(system_and_params, full_step):
 def test_traces_once_per_shape(system_and_params, full_step):
     _, params = system_and_params
     _, steer = full_step
-    for k in (1, 5, 2):  # the live K is traced: no recompiles
-        steer(params, _obs(k), _tokens(), jax.random.key(k), jnp.int32(k))
+    for k, name in ((1, "full"), (5, "policy"), (2, "random"), (3, "primitives+steer")):
+        # the live K and the method flags are traced: no recompiles
+        steer(params, _obs(k), _tokens(), jax.random.key(k), jnp.int32(k), method(name)[1])
     assert steer._cache_size() == 1
 
 
@@ -83,33 +84,42 @@ def test_vmap_over_envs_matches_single(system_and_params, full_step):
     obs = jax.tree.map(lambda *x: jnp.stack(x), _obs(0), _obs(1))
     rngs = jax.random.split(jax.random.key(3), 2)
     tokens = jnp.stack([_tokens(), _tokens()])
-    batched = jax.jit(jax.vmap(steer.__wrapped__ if hasattr(steer, "__wrapped__") else steer,
-                               in_axes=(None, 0, 0, 0, None)))
-    out = batched(params, obs, tokens, rngs, jnp.int32(5))
+    meth = method("full")[1]
+    batched = jax.jit(jax.vmap(steer, in_axes=(None, 0, 0, 0, None, None)))
+    out = batched(params, obs, tokens, rngs, jnp.int32(5), meth)
     for i in range(2):
-        single = steer(params, jax.tree.map(lambda x: x[i], obs), tokens[i], rngs[i], jnp.int32(5))
+        single = steer(params, jax.tree.map(lambda x: x[i], obs), tokens[i], rngs[i], jnp.int32(5), meth)
         np.testing.assert_allclose(out.scores[i], single.scores, rtol=1e-4, atol=1e-4)
         assert int(out.chosen[i]) == int(single.chosen)
 
 
-@pytest.mark.parametrize("method", ["policy", "random", "primitives+steer"])
-def test_stage_swaps(system_and_params, method):
-    system, params = system_and_params
-    cfg = method_config(method)
-    out = jax.jit(make_steer(system, cfg))(params, _obs(), _tokens(), jax.random.key(2), jnp.int32(5))
+@pytest.mark.parametrize("name", ["policy", "random", "primitives+steer"])
+def test_method_flags(system_and_params, full_step, name):
+    _, params = system_and_params
+    _, steer = full_step
+    out = steer(params, _obs(), _tokens(), jax.random.key(2), jnp.int32(5), method(name)[1])
+    flags = METHODS[name][1]
     valid = np.asarray(out.candidates.valid)
-    assert valid[:5].all() == METHODS[method]["use_policy"]
-    assert valid[5:].all() == METHODS[method]["use_primitives"]
-    if method == "policy":
+    np.testing.assert_array_equal(valid[:5], flags["use_policy"])
+    np.testing.assert_array_equal(valid[5:], flags["use_primitives"])
+    if name == "policy":
         assert int(out.chosen) == 0
     else:
         assert valid[int(out.chosen)]
 
 
+def test_scorer_none_compiles_without_world_model(system_and_params):
+    system, params = system_and_params
+    cfg, meth = method_config("random")
+    assert cfg.scorer == "none"
+    out = jax.jit(make_steer(system, cfg))(params, _obs(), _tokens(), jax.random.key(2), jnp.int32(5), meth)
+    assert np.asarray(out.candidates.valid)[int(out.chosen)]
+
+
 def test_config_errors():
     with pytest.raises(KeyError, match="method 'best' unknown"):
         method_config("best")
-    with pytest.raises(ValueError, match="needs scores"):
-        method_config("full", scorer="none")
+    with pytest.raises(ValueError, match="scorer: expected one of"):
+        method_config("full", scorer="imagine")
     with pytest.raises(ValueError, match="max_samples: expected >= 1, got 0"):
         method_config("full", max_samples=0)

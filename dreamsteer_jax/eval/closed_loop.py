@@ -1,8 +1,9 @@
 """Batched closed-loop episodes: steer every ``execute_steps`` control steps, ``lax.scan`` over time.
 
 ``make_episode(env, system, steer_cfg, execute_steps)`` returns a pure single-episode function
-``episode(params, rng, tokens_table, num_samples) -> EpisodeResult``; ``run_episodes`` vmaps it
-over environments and jits it once. The episode has ``env.cfg.episode_length // execute_steps``
+``episode(params, rng, tokens_table, num_samples, method) -> EpisodeResult``; ``run_episodes``
+vmaps it over environments (each with its own rng and, optionally, its own traced ``Method``, so
+several methods share one compile and one batch) and jits it once. The episode has ``env.cfg.episode_length // execute_steps``
 steering steps; success and target contact latch in the env state, so a finished episode simply
 keeps running (its result is fixed) instead of branching per environment.
 """
@@ -22,7 +23,7 @@ from jaxtyping import Array, Bool, Float, Int, UInt8
 from dreamsteer_jax.eval.metrics import rate_row
 from dreamsteer_jax.models import text as text_lib
 from dreamsteer_jax.steer.candidates import SOURCE_PRIMITIVE
-from dreamsteer_jax.steer.pipeline import SteerConfig, SteerParams, SteerSystem, make_steer
+from dreamsteer_jax.steer.pipeline import Method, SteerConfig, SteerParams, SteerSystem, make_steer, stack_methods
 from dreamsteer_jax.steer.primitives import PRIMITIVE_NAMES
 
 
@@ -62,14 +63,14 @@ def make_episode(env, system: SteerSystem, steer_cfg: SteerConfig, execute_steps
     num_steer_steps = env.cfg.episode_length // execute_steps
 
     def episode(params: SteerParams, rng: jax.Array, tokens_table: Int[Array, "O R L"],
-                num_samples: Int[Array, ""]) -> EpisodeResult:
+                num_samples: Int[Array, ""], meth: Method) -> EpisodeResult:
         rng_reset, rng_steer = jax.random.split(rng)
         state = env.reset(rng_reset)
         tokens = tokens_table[state.target_object, state.receptacle]
 
         def steer_step(state, i):
             obs = env.observe(state)
-            out = steer(params, obs, tokens, jax.random.fold_in(rng_steer, i), num_samples, state)
+            out = steer(params, obs, tokens, jax.random.fold_in(rng_steer, i), num_samples, meth, state)
 
             def control(s, a):
                 return env.step(s, a), s.success
@@ -94,24 +95,34 @@ def make_episode(env, system: SteerSystem, steer_cfg: SteerConfig, execute_steps
 
 
 def run_episodes(env, system: SteerSystem, params: SteerParams, steer_cfg: SteerConfig, execute_steps: int,
-                 tokenizer: text_lib.Tokenizer, num_episodes: int, seed: int = 0, num_samples: int | None = None,
-                 batch: int = 256, record: bool = False) -> EpisodeResult:
-    """Runs ``num_episodes`` episodes, ``batch`` environments at a time (one compile); numpy results."""
+                 tokenizer: text_lib.Tokenizer, methods: Method | list[Method], num_episodes: int, seed: int = 0,
+                 num_samples: int | None = None, batch: int = 256, record: bool = False) -> EpisodeResult:
+    """Runs ``num_episodes`` episodes, ``batch`` environments at a time (one compile); numpy results.
+
+    ``methods``: one ``Method`` for every episode, or a list with one per episode (then
+    ``num_episodes`` must equal its length): episode i runs ``methods[i]`` with rng i.
+    """
     num_samples = steer_cfg.max_samples if num_samples is None else num_samples
     if not 1 <= num_samples <= steer_cfg.max_samples:
         raise ValueError(f"num_samples: expected in [1, {steer_cfg.max_samples}], got {num_samples}")
+    if isinstance(methods, list):
+        if len(methods) != num_episodes:
+            raise ValueError(f"methods: expected one per episode ({num_episodes}), got {len(methods)}")
+        per_episode = stack_methods(methods)
+    else:
+        per_episode = jax.tree.map(lambda x: jnp.broadcast_to(x, (num_episodes,)), methods)
     table = jnp.asarray(instruction_table(env, tokenizer))
     episode = make_episode(env, system, steer_cfg, execute_steps, record)
-    run = jax.jit(jax.vmap(episode, in_axes=(None, 0, None, None)))
+    run = jax.jit(jax.vmap(episode, in_axes=(None, 0, None, None, 0)))
     rngs = jax.random.split(jax.random.key(seed), num_episodes)
+    batch = min(batch, num_episodes)
     outs = []
     for start in range(0, num_episodes, batch):
-        chunk = rngs[start:start + batch]
-        pad = batch - chunk.shape[0] if num_episodes > batch else 0
-        if pad:
-            chunk = jnp.concatenate([chunk, rngs[:pad]])
-        res = jax.device_get(run(params, chunk, table, jnp.int32(num_samples)))
-        outs.append(jax.tree.map(lambda x: x[: batch - pad], res))
+        idx = np.arange(start, start + batch) % num_episodes  # the last batch wraps: one compiled shape
+        n = min(batch, num_episodes - start)
+        res = jax.device_get(run(params, rngs[idx], table, jnp.int32(num_samples),
+                                 jax.tree.map(lambda x: x[idx], per_episode)))
+        outs.append(jax.tree.map(lambda x: x[:n], res))
     return jax.tree.map(lambda *x: np.concatenate(x), *outs)
 
 
@@ -148,12 +159,12 @@ def evaluate_method(method: str, task: str, trials: int, preset: str, checkpoint
     from dreamsteer_jax.steer.pipeline import method_config
 
     cfg, system, params = load_bundle(checkpoints, preset)
-    steer_cfg = method_config(method, max_samples=max(num_samples, 1))
+    steer_cfg, meth = method_config(method, max_samples=max(num_samples, 1))
     env = make_env(task, cfg.env)
     tokenizer = text_lib.Tokenizer.from_config(cfg.policy.text)
     t0 = time.time()
-    result = run_episodes(env, system, params, steer_cfg, cfg.execute_steps, tokenizer, trials, seed,
-                          num_samples, batch=min(batch, trials))
+    result = run_episodes(env, system, params, steer_cfg, cfg.execute_steps, tokenizer, meth, trials, seed,
+                          num_samples, batch=batch)
     metric = "contact" if task.startswith("instruction_following") else "success"
     summary = summarize(env, result, metric)
     summary.update(method=method, task=task, wall_s=time.time() - t0)

@@ -31,8 +31,8 @@ def gripper_command_of(gripper_width: Float[Array, "1"], open_width: float, clos
 def build_candidates(
     joint_chunks: Float[Array, "K H+1 8"],
     num_samples: Int[Array, ""],
-    use_policy: bool,
-    use_primitives: bool,
+    use_policy: Bool[Array, ""],
+    use_primitives: Bool[Array, ""],
     primitive_displacement: float,
     gripper_now: Float[Array, ""],
 ) -> Candidates:

@@ -1,20 +1,23 @@
 """The DreamSteer step as ONE compiled function: propose -> encode -> rollout -> decode -> score -> select.
 
-``make_steer(system, cfg)`` returns a pure ``steer(params, obs, tokens, rng, num_samples,
+``make_steer(system, cfg)`` returns a pure ``steer(params, obs, tokens, rng, num_samples, method,
 env_state=None) -> StepOut`` for one environment; ``jax.jit`` it as is, or ``jax.vmap`` it over
-environments (``in_axes=(None, 0, 0, 0, None, 0)``) inside a closed-loop ``lax.scan``. Each stage is
-chosen by the static config:
+environments inside a closed-loop ``lax.scan`` (eval.closed_loop). Stages:
 
-  proposals   policy samples (K slots, ``num_samples`` of them live) and/or the 8 primitives
-  scorer      ``world_model``: encode the observation, imagine every candidate with the latent world
-              model (KV cache, context prefilled once, vmapped over candidates), decode the scored
-              view, sum pairwise progress over the horizon (method.md step 4);
-              ``true_value``: the same score on frames of the TRUE simulator rolled out from a copy of
-              the current state (oracle_world); ``true_progress``: the true rollout's privileged
-              progress gain (oracle_all); ``none``: no scores (policy / random baselines)
-  selector    steer.selectors by name
+  proposals  K policy samples (``max_samples`` static slots, ``num_samples`` live) and/or the 8
+             primitives: chosen by the traced ``Method`` flags
+  scorer     static (it decides what is computed):
+             ``world_model``: encode the observation, imagine every candidate with the latent world
+             model (KV cache; the context is prefilled once and only the per-candidate steps are
+             vmapped), decode the scored view, sum pairwise progress over the horizon (method.md 4);
+             ``oracle``: roll every candidate out in the TRUE simulator from copies of the current
+             state; score the real frames with the learned value (oracle_world) or take the true
+             privileged progress gain (oracle_all), by the traced ``Method.oracle_progress``;
+             ``none``: no scores (baselines that never look at scores)
+  selector   argmax / random / policy, by the traced ``Method.selector``
 
-The oracles need the env state; deployment code passes ``env_state=None`` and a learned scorer.
+Methods that differ only in traced flags share one compile (the CLI's seven methods need three).
+The oracle scorer needs the env state; deployment code passes ``env_state=None``.
 """
 
 from __future__ import annotations
@@ -26,27 +29,24 @@ import chex
 import flax.struct
 import jax
 import jax.numpy as jnp
-from jaxtyping import Array, Float, Int, UInt8
+from jaxtyping import Array, Bool, Float, Int, UInt8
 
 from dreamsteer_jax.models import world_model as wm_lib
 from dreamsteer_jax.steer.candidates import build_candidates, gripper_command_of
-from dreamsteer_jax.steer.selectors import get_selector
+from dreamsteer_jax.steer.selectors import select_by_index, selector_index
 from dreamsteer_jax.types import Candidates, Observation, StepOut
 
-SCORERS = ("world_model", "true_value", "true_progress", "none")
+SCORERS = ("world_model", "oracle", "none")
 
 
 @dataclasses.dataclass(frozen=True)
 class SteerConfig:
-    """Static settings of one steering step (method.md: K=5, H=10, 8 primitives, every 5 steps)."""
+    """Static settings of one steering step (method.md: K=5, H=10, 8 primitives)."""
 
     max_samples: int = 5  # compiled policy slots; the live count is a runtime argument
     horizon: int = 10
     primitive_displacement: float = 0.08  # metres over the H steps of a translation primitive
-    use_policy: bool = True
-    use_primitives: bool = True
     scorer: str = "world_model"
-    selector: str = "argmax"
     score_view: int = 0  # the left external view, as the paper
     return_imagined: bool = False
     open_width: float = 0.08  # fully open finger gap (m), for the primitives' held gripper command
@@ -58,33 +58,54 @@ class SteerConfig:
             raise ValueError(f"SteerConfig.horizon: expected >= 1, got {self.horizon}")
         if self.scorer not in SCORERS:
             raise ValueError(f"SteerConfig.scorer: expected one of {SCORERS}, got {self.scorer!r}")
-        get_selector(self.selector)
-        if not (self.use_policy or self.use_primitives):
-            raise ValueError("SteerConfig: at least one of use_policy / use_primitives must be True")
-        if self.scorer == "none" and self.selector in ("argmax", "oracle_world", "oracle_all"):
-            raise ValueError(f"SteerConfig: selector {self.selector!r} needs scores, but scorer='none'")
 
     @property
     def num_candidates(self) -> int:
         return self.max_samples + 8
 
 
-# The CLI's method names (results.md) -> the stages they use.
-METHODS: dict[str, dict[str, Any]] = {
-    "policy": dict(use_policy=True, use_primitives=False, scorer="none", selector="policy"),
-    "policy+steer": dict(use_policy=True, use_primitives=False, scorer="world_model", selector="argmax"),
-    "random": dict(use_policy=True, use_primitives=True, scorer="none", selector="random"),
-    "primitives+steer": dict(use_policy=False, use_primitives=True, scorer="world_model", selector="argmax"),
-    "full": dict(use_policy=True, use_primitives=True, scorer="world_model", selector="argmax"),
-    "oracle_world": dict(use_policy=True, use_primitives=True, scorer="true_value", selector="oracle_world"),
-    "oracle_all": dict(use_policy=True, use_primitives=True, scorer="true_progress", selector="oracle_all"),
+@flax.struct.dataclass
+class Method:
+    """Traced choices of a steering method (scalars; batch them to compare methods in one call)."""
+
+    use_policy: Bool[Array, ""]
+    use_primitives: Bool[Array, ""]
+    selector: Int[Array, ""]  # index into steer.selectors.SELECTOR_NAMES
+    oracle_progress: Bool[Array, ""]  # oracle scorer: privileged progress (True) or learned value
+
+
+# The CLI's method names (results.md) -> (static scorer, traced flags).
+METHODS: dict[str, tuple[str, dict[str, Any]]] = {
+    "policy": ("none", dict(use_policy=True, use_primitives=False, selector="policy")),
+    "random": ("none", dict(use_policy=True, use_primitives=True, selector="random")),
+    "policy+steer": ("world_model", dict(use_policy=True, use_primitives=False, selector="argmax")),
+    "primitives+steer": ("world_model", dict(use_policy=False, use_primitives=True, selector="argmax")),
+    "full": ("world_model", dict(use_policy=True, use_primitives=True, selector="argmax")),
+    "oracle_world": ("oracle", dict(use_policy=True, use_primitives=True, selector="argmax")),
+    "oracle_all": ("oracle", dict(use_policy=True, use_primitives=True, selector="argmax", oracle_progress=True)),
 }
 
 
-def method_config(method: str, **overrides) -> SteerConfig:
-    if method not in METHODS:
-        raise KeyError(f"method '{method}' unknown; valid: {sorted(METHODS)}")
-    return SteerConfig(**{**METHODS[method], **overrides})
+def method(name: str) -> tuple[str, Method]:
+    """(scorer the method needs compiled, its traced flags)."""
+    if name not in METHODS:
+        raise KeyError(f"method '{name}' unknown; valid: {sorted(METHODS)}")
+    scorer, flags = METHODS[name]
+    return scorer, Method(
+        use_policy=jnp.asarray(flags["use_policy"]), use_primitives=jnp.asarray(flags["use_primitives"]),
+        selector=jnp.asarray(selector_index(flags["selector"]), jnp.int32),
+        oracle_progress=jnp.asarray(flags.get("oracle_progress", False)),
+    )
+
+
+def method_config(name: str, **overrides) -> tuple[SteerConfig, Method]:
+    """A config whose scorer serves ``name``, and the method's flags."""
+    scorer, flags = method(name)
+    return SteerConfig(**{"scorer": scorer, **overrides}), flags
+
+
+def stack_methods(methods: list[Method]) -> Method:
+    return jax.tree.map(lambda *x: jnp.stack(x), *methods)
 
 
 @flax.struct.dataclass
@@ -151,7 +172,7 @@ def true_rollouts(env, env_state, actions: Float[Array, "C H 7"], score_view: in
 
 
 def score_candidates(system: SteerSystem, cfg: SteerConfig, params: SteerParams, obs: Observation,
-                     tokens: Int[Array, "L"], cands: Candidates, env_state=None):
+                     tokens: Int[Array, "L"], cands: Candidates, meth: Method, env_state=None):
     """Scores [C] (and the scored frames [C, H, h, w, 3] or None) by the configured scorer."""
     c = cands.actions.shape[0]
     if cfg.scorer == "none":
@@ -160,32 +181,33 @@ def score_candidates(system: SteerSystem, cfg: SteerConfig, params: SteerParams,
         frames = imagine(system, params, obs, cands.actions, cfg.score_view)
     else:
         if env_state is None or system.env is None:
-            raise ValueError(f"scorer {cfg.scorer!r} is an oracle: it needs system.env and env_state")
+            raise ValueError("scorer 'oracle' rolls candidates out in the true simulator: it needs system.env "
+                             "and env_state")
         frames, progress = true_rollouts(system.env, env_state, cands.actions, cfg.score_view)
-        if cfg.scorer == "true_progress":
-            return progress[:, -1] - system.env.privileged(env_state).progress, frames
     current = jnp.broadcast_to(obs.images[cfg.score_view], (c, 1, *frames.shape[2:]))
     clips = jnp.concatenate([current, frames], axis=1)  # [C, H+1, h, w, 3]; o_hat[t] = o_t
     scores = jax.vmap(system.value.trajectory_score, in_axes=(None, 0, None))(params.value, clips, tokens)
+    if cfg.scorer == "oracle":
+        gain = progress[:, -1] - system.env.privileged(env_state).progress
+        scores = jnp.where(meth.oracle_progress, gain, scores)
     return scores, frames
 
 
 def make_steer(system: SteerSystem, cfg: SteerConfig):
     """The single-environment steering step; see the module docstring."""
-    select = get_selector(cfg.selector)
 
     @chex.assert_max_traces(n=4)
     def steer(params: SteerParams, obs: Observation, tokens: Int[Array, "L"], rng: jax.Array,
-              num_samples: Int[Array, ""], env_state=None) -> StepOut:
+              num_samples: Int[Array, ""], meth: Method, env_state=None) -> StepOut:
         rng_policy, rng_select = jax.random.split(rng)
         chunks = system.policy.sample(params.policy, obs, tokens, rng_policy, cfg.max_samples)
         chex.assert_shape(chunks, (cfg.max_samples, cfg.horizon + 1, 8))
         cands = build_candidates(
-            chunks, num_samples, cfg.use_policy, cfg.use_primitives, cfg.primitive_displacement,
+            chunks, num_samples, meth.use_policy, meth.use_primitives, cfg.primitive_displacement,
             gripper_command_of(obs.gripper_width, cfg.open_width),
         )
-        scores, frames = score_candidates(system, cfg, params, obs, tokens, cands, env_state)
-        chosen = select(scores, cands.valid, rng_select)
+        scores, frames = score_candidates(system, cfg, params, obs, tokens, cands, meth, env_state)
+        chosen = select_by_index(meth.selector, scores, cands.valid, rng_select)
         return StepOut(
             chosen=chosen,
             chosen_actions=cands.actions[chosen],

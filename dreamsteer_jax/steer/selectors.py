@@ -1,8 +1,9 @@
 """Selectors: which candidate to execute, given scores over a masked candidate set.
 
-All selectors share one signature ``select(scores[C], valid[C], rng) -> index`` so the pipeline
-swaps them by name. ``policy`` is no steering (the first policy sample); the oracles differ from
-``argmax`` only in where their scores come from (see steer.pipeline), not in how they select.
+All selectors share one signature ``select(scores[C], valid[C], rng) -> index``. The pipeline picks
+one by a traced index (``select_by_index``), so every method that differs only in its selector
+shares one compiled function. ``policy`` is no steering (the first policy sample); the oracles use
+``argmax`` and differ only in where their scores come from (see steer.pipeline).
 """
 
 from __future__ import annotations
@@ -35,16 +36,22 @@ def first_select(scores, valid, rng):
     return jnp.int32(0)
 
 
-SELECTORS: dict[str, Selector] = {
-    "argmax": argmax_select,
-    "random": random_select,
-    "policy": first_select,
-    "oracle_world": argmax_select,
-    "oracle_all": argmax_select,
-}
+SELECTORS: dict[str, Selector] = {"argmax": argmax_select, "random": random_select, "policy": first_select}
+SELECTOR_NAMES: tuple[str, ...] = tuple(SELECTORS)
+
+
+def selector_index(name: str) -> int:
+    """Index of a selector for ``select_by_index`` (a traced choice: one compile serves all)."""
+    if name not in SELECTORS:
+        raise KeyError(f"selector '{name}' unknown; valid: {sorted(SELECTORS)}")
+    return SELECTOR_NAMES.index(name)
 
 
 def get_selector(name: str) -> Selector:
-    if name not in SELECTORS:
-        raise KeyError(f"selector '{name}' unknown; valid: {sorted(SELECTORS)}")
-    return SELECTORS[name]
+    return SELECTORS[SELECTOR_NAMES[selector_index(name)]]
+
+
+def select_by_index(index: Int[Array, ""], scores, valid, rng) -> Int[Array, ""]:
+    """``lax.switch`` over the selectors in ``SELECTOR_NAMES`` order."""
+    branches = [lambda s, v, r, f=f: f(s, v, r) for f in SELECTORS.values()]
+    return jax.lax.switch(index, branches, scores, valid, rng)

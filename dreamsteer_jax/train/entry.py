@@ -1,0 +1,115 @@
+"""``dreamsteer train {tokenizer,world-model,policy,value}``: one component from dataset folders.
+
+Every component trains through ``trainer.fit`` (AdamW, clipping, warmup-cosine, orbax resume,
+JSONL metrics, progress bar) and leaves its parameters in ``out/<component>``, the layout a
+checkpoint bundle uses (see dreamsteer_jax.bundle), so ``out`` becomes a bundle once all four are
+trained into it and ``write_manifest`` is called (``finalize_bundle``).
+
+Data selection follows the paper's split of responsibilities:
+  tokenizer    every frame of every dataset given
+  world-model  every dataset given (broad: expert + noisy_expert + play + primitives)
+  policy       ``noisy_expert`` episodes only (behaviour cloning; give it policy_train data)
+  value        every dataset given, with half the pairs passed through the frozen tokenizer
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import os
+from pathlib import Path
+from typing import Sequence
+
+from dreamsteer_jax.configs import Config, get_config
+from dreamsteer_jax.data.loader import WindowLoader
+from dreamsteer_jax.models import vision as vision_lib
+from dreamsteer_jax.train import trainer
+
+COMPONENT_DIRS = {"tokenizer": "tokenizer", "world-model": "world_model", "policy": "policy", "value": "value"}
+
+
+def _train_cfg(cfg: Config, component: str, steps: int | None, batch_size: int | None, seed: int) -> trainer.TrainConfig:
+    tc = getattr(cfg.train, COMPONENT_DIRS[component])
+    overrides = {"seed": seed}
+    if steps is not None:
+        overrides["steps"] = steps
+    if batch_size is not None:
+        overrides["batch_size"] = batch_size
+    return dataclasses.replace(tc, **overrides)
+
+
+def _tokenizer_params(cfg: Config, path: str | None, out: str):
+    from dreamsteer_jax.train.tokenizer_train import load_tokenizer
+
+    path = path or os.path.join(out, "tokenizer")
+    if not os.path.isdir(path):
+        raise FileNotFoundError(f"frozen tokenizer: no checkpoint at {path!r}; train it first "
+                                f"(dreamsteer train tokenizer --out {out}) or pass --tokenizer DIR")
+    return load_tokenizer(cfg.vision, path)
+
+
+def train_component(component: str, preset: str, data: Sequence[str], out: str, steps: int | None = None,
+                    batch_size: int | None = None, tokenizer: str | None = None, seed: int = 0,
+                    progress: bool = True) -> list[dict]:
+    """Trains ``component`` on ``data`` into ``out/<component>``; returns the logged metrics."""
+    if component not in COMPONENT_DIRS:
+        raise KeyError(f"component {component!r} unknown; valid: {sorted(COMPONENT_DIRS)}")
+    if not data:
+        raise ValueError("train: no --data folders given")
+    cfg = get_config(preset)
+    tc = _train_cfg(cfg, component, steps, batch_size, seed)
+    run_dir = os.path.join(out, "runs", COMPONENT_DIRS[component])
+    if component == "tokenizer":
+        from dreamsteer_jax.train.tokenizer_train import train_tokenizer
+
+        loader = WindowLoader(data, window=1, batch_size=tc.batch_size, seed=seed,
+                              fields=("images", "view_mask", "valid"))
+        _, history = train_tokenizer(cfg.vision, loader.batch, tc, run_dir, progress=progress)
+        _move(run_dir, "tokenizer", out)
+    elif component == "world-model":
+        from dreamsteer_jax.train.wm_train import train_world_model
+
+        vision_params = _tokenizer_params(cfg, tokenizer, out)
+        loader = WindowLoader(data, window=cfg.train.wm_window, batch_size=tc.batch_size, seed=seed)
+        _, history = train_world_model(cfg.world_model, vision_lib.ConvTokenizer(cfg.vision), vision_params,
+                                       loader.batch, tc, run_dir, loss_cfg=cfg.train.wm_loss, progress=progress)
+        _move(run_dir, "world_model", out)
+    elif component == "policy":
+        from dreamsteer_jax.train.policy_train import train_policy
+
+        loader = WindowLoader(data, window=cfg.policy.horizon + 1, batch_size=tc.batch_size, seed=seed,
+                              episode_filter=lambda m: m["kind"] == "noisy_expert")
+        _, history = train_policy(cfg.policy, loader.batch, tc, run_dir, progress=progress)
+        _move(run_dir, "model", out, "policy")
+    else:
+        from dreamsteer_jax.train.value_train import tokenizer_reconstruct, train_value
+
+        vision_params = _tokenizer_params(cfg, tokenizer, out)
+        reconstruct = tokenizer_reconstruct(vision_lib.ConvTokenizer(cfg.vision), vision_params,
+                                            cfg.vision.num_views, cfg.value.view_index)
+        loader = WindowLoader(data, window=2 * cfg.value.max_gap + 1, batch_size=tc.batch_size, seed=seed)
+        _, history = train_value(cfg.value, loader.batch, tc, run_dir, reconstruct=reconstruct, progress=progress)
+        _move(run_dir, "model", out, "value")
+    return history
+
+
+def _move(run_dir: str, name: str, out: str, dest: str | None = None) -> None:
+    """Places the trained parameters at ``out/<dest or name>`` (the bundle layout)."""
+    src, dst = Path(run_dir) / name, Path(out) / (dest or name)
+    if not src.is_dir():
+        raise FileNotFoundError(f"training left no parameters at {src}")
+    if dst.exists():
+        import shutil
+
+        shutil.rmtree(dst)
+    os.replace(src, dst)
+
+
+def finalize_bundle(out: str, preset: str, extra: dict | None = None) -> Path:
+    """Writes ``out/bundle.json`` once all four components are in ``out``."""
+    from dreamsteer_jax.bundle import COMPONENTS, write_manifest
+
+    missing = [c for c in COMPONENTS if not (Path(out) / c).is_dir()]
+    if missing:
+        raise FileNotFoundError(f"bundle {out!r}: components {missing} not trained yet")
+    return write_manifest(out, get_config(preset), extra=extra)
+
