@@ -32,4 +32,4 @@ class ModelParams:
 
     def num_params(self) -> int:
         """Scalar count of the ``nnx.Param`` entries."""
-        return int(sum(np.prod(np.shape(x)) for x in jax.tree.leaves(self.state.filter(nnx.Param))))
+        return int(sum(np.prod(np.shape(x)) for x in jax.tree.leaves(nnx.filter_state(self.state, nnx.Param))))

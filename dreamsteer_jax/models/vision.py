@@ -55,9 +55,9 @@ class VisionConfig:
 
 
 PRESETS: dict[str, VisionConfig] = {
-    "tiny": VisionConfig(image_size=32, patch=8, num_views=2, latent_dim=32, width=64, stem_width=16, blocks=1),
+    "tiny": VisionConfig(image_size=32, patch=8, num_views=3, latent_dim=32, width=64, stem_width=16, blocks=1),
     "sim": VisionConfig(image_size=64, patch=8, num_views=3, latent_dim=64, width=128, stem_width=32, blocks=2),
-    "paper": VisionConfig(image_size=224, patch=14, num_views=2, latent_dim=1024, width=512, stem_width=32, blocks=2),
+    "paper": VisionConfig(image_size=224, patch=14, num_views=3, latent_dim=1024, width=512, stem_width=32, blocks=2),
 }
 
 

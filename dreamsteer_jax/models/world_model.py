@@ -102,12 +102,12 @@ class WorldModelConfig:
 
 
 PRESETS: dict[str, WorldModelConfig] = {
-    "tiny": WorldModelConfig(num_views=2, grid=4, latent_dim=32, d_model=64, layers=2, heads=4, context=8),
+    "tiny": WorldModelConfig(num_views=3, grid=4, latent_dim=32, d_model=64, layers=2, heads=4, context=8),
     "sim": WorldModelConfig(
         num_views=3, grid=8, latent_dim=64, d_model=256, layers=6, heads=8, context=16, control_hidden=128
     ),
     "paper": WorldModelConfig(
-        num_views=2, grid=16, latent_dim=1024, d_model=1536, layers=8, heads=24, context=16, control_dim=16,
+        num_views=3, grid=16, latent_dim=1024, d_model=1536, layers=8, heads=24, context=16, control_dim=16,
         control_hidden=256,
     ),
 }

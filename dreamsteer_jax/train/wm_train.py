@@ -150,11 +150,17 @@ def fake_batch(
     batch_size: int = 4,
     window: int = 8,
     p_truncated: float = 0.25,
+    views_present: tuple[bool, ...] | None = None,
 ) -> dict[str, np.ndarray]:
     """A data-contract batch from a toy world where the ee moves by the actions and each view
     sees a square at a fixed projection of the ee position (red open / green closed gripper).
-    A ``p_truncated`` fraction of windows run past their episode's end (edge-padded, invalid)."""
+    A ``p_truncated`` fraction of windows run past their episode's end (edge-padded, invalid).
+    ``views_present`` (default: all) marks rendered views; the others are zeros with
+    ``view_mask=False``, as the data contract has it (tiny renders ("left", "wrist"))."""
     wm_cfg.matches(vision_cfg)
+    present = np.ones(vision_cfg.num_views, bool) if views_present is None else np.asarray(views_present, bool)
+    if present.shape != (vision_cfg.num_views,):
+        raise ValueError(f"views_present: expected {vision_cfg.num_views} entries, got {present.shape}")
     get_embodiment(wm_cfg.embodiment)
     rs = rng if isinstance(rng, np.random.Generator) else np.random.default_rng(rng)
     b, t, v, s = batch_size, window, vision_cfg.num_views, vision_cfg.image_size
@@ -170,7 +176,7 @@ def fake_batch(
         "gripper_width": np.zeros((b, 1), np.float32),
     }
     step = jax.jit(jax.vmap(franka_integrate))
-    lengths = np.where(rs.uniform(size=b) < p_truncated, rs.integers(2, t + 1, size=b), t)
+    lengths = np.where(rs.uniform(size=b) < p_truncated, rs.integers(min(2, t), t + 1, size=b), t)
     for i in range(t):
         pos[:, i], quat[:, i] = state["ee_pos"], state["ee_quat"]
         if i + 1 < t:
@@ -187,7 +193,8 @@ def fake_batch(
         a0, a1 = axes[j % len(axes)]
         rows = (s / 2 + (pos[..., a0] - centre[a0]) * s * 1.5).reshape(-1)
         cols = (s / 2 + (pos[..., a1] - centre[a1]) * s * 1.5).reshape(-1)
-        images[:, :, j] = _render_square(s, rows, cols, colours, side=max(2, s // 5)).reshape(b, t, s, s, 3)
+        if present[j]:
+            images[:, :, j] = _render_square(s, rows, cols, colours, side=max(2, s // 5)).reshape(b, t, s, s, 3)
     steps = np.arange(t)[None, :]
     valid = steps < lengths[:, None]
     last = np.minimum(steps, lengths[:, None] - 1)  # edge padding, as the loader does
@@ -195,7 +202,7 @@ def fake_batch(
     actions = np.where(valid[..., None] & (steps < lengths[:, None] - 1)[..., None], actions, 0.0).astype(np.float32)
     return {
         "images": pad(images),
-        "view_mask": np.ones((b, t, v), bool),
+        "view_mask": np.broadcast_to(present, (b, t, v)).copy(),
         "joint_pos": np.zeros((b, t, 7), np.float32),
         "ee_pos": pad(pos),
         "ee_quat": pad(quat),

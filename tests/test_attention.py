@@ -1,0 +1,150 @@
+"""RoPE, mask rules, the attention modules and the KV ring (single layer, tiny sizes)."""
+
+from __future__ import annotations
+
+import chex
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from flax import nnx
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from dreamsteer_jax.models.attention import (
+    CrossAttention,
+    KVRing,
+    SpatialAttention,
+    TemporalAttention,
+    banded_causal,
+    grid_positions,
+    rope,
+)
+
+D, HEADS, WINDOW = 32, 2, 4
+FAST = settings(max_examples=15, deadline=None)
+
+
+@given(shift=st.integers(-50, 50), seed=st.integers(0, 1000))
+@FAST
+def test_rope_is_relative_and_norm_preserving(shift, seed):
+    k1, k2 = jax.random.split(jax.random.key(seed))
+    q, k = jax.random.normal(k1, (5, 2, 8)), jax.random.normal(k2, (5, 2, 8))
+    pos = jnp.arange(5.0)[:, None] * jnp.array([[1.0, 2.0]])  # 2 position axes
+    logits = lambda p: jnp.einsum("ihd,jhd->hij", rope(q, p), rope(k, p))  # noqa: E731
+    np.testing.assert_allclose(logits(pos), logits(pos + shift), rtol=1e-4, atol=1e-4)
+    np.testing.assert_allclose(jnp.linalg.norm(rope(q, pos), axis=-1), jnp.linalg.norm(q, axis=-1), rtol=1e-5)
+
+
+def test_rope_rejects_bad_head_width():
+    with pytest.raises(ValueError, match="divisible"):
+        rope(jnp.zeros((3, 1, 6)), jnp.zeros((3, 2)))
+
+
+@given(window=st.integers(1, 6), tq=st.integers(1, 8))
+@FAST
+def test_banded_causal_rule(window, tq):
+    q = jnp.arange(tq)
+    k = jnp.concatenate([jnp.array([-1]), jnp.arange(tq)])
+    m = np.asarray(banded_causal(q, k, window))
+    for i in range(tq):
+        for j, kp in enumerate(np.asarray(k)):
+            assert m[i, j] == (0 <= kp <= i and kp > i - window)
+
+
+def test_grid_positions_layout():
+    pos = grid_positions(2, 3)
+    chex.assert_shape(pos, (18, 2))
+    np.testing.assert_array_equal(pos[:9], pos[9:])
+    np.testing.assert_array_equal(pos[4], [1.0, 1.0])
+
+
+@pytest.fixture(scope="module")
+def mods():
+    rngs = nnx.Rngs(0)
+    return dict(
+        spatial=SpatialAttention(D, HEADS, 10_000.0, rngs=rngs),
+        temporal=TemporalAttention(D, HEADS, WINDOW, 10_000.0, joint=False, rngs=rngs),
+        joint=TemporalAttention(D, HEADS, WINDOW, 10_000.0, joint=True, rngs=rngs),
+        cross=CrossAttention(D, HEADS, rngs=rngs),
+    )
+
+
+def test_shapes(mods):
+    x = jax.random.normal(jax.random.key(1), (6, 8, D))
+    c = jax.random.normal(jax.random.key(2), (6, 3, D))
+    chex.assert_shape(mods["spatial"](x, grid_positions(2, 2), jnp.ones(8, bool)), (6, 8, D))
+    chex.assert_shape(mods["temporal"](x, jnp.arange(6)), (6, 8, D))
+    chex.assert_shape(mods["joint"](c, jnp.arange(6)), (6, 3, D))
+    chex.assert_shape(mods["cross"](x, c), (6, 8, D))
+
+
+def test_spatial_ignores_masked_keys(mods):
+    x = jax.random.normal(jax.random.key(1), (2, 8, D))
+    mask = jnp.array([True] * 4 + [False] * 4)
+    y1 = mods["spatial"](x, grid_positions(2, 2), mask)
+    y2 = mods["spatial"](x.at[:, 4:].set(99.0), grid_positions(2, 2), mask)
+    np.testing.assert_allclose(y1[:, :4], y2[:, :4], atol=1e-5)
+
+
+@pytest.mark.parametrize("kind", ["temporal", "joint"])
+@given(t=st.integers(0, 7), seed=st.integers(0, 100))
+@FAST
+def test_temporal_causal_and_banded(mods, kind, t, seed):
+    n = 8 if kind == "temporal" else 3
+    x = jax.random.normal(jax.random.key(seed), (8, n, D))
+    f = jax.jit(lambda x: mods[kind](x, jnp.arange(8)))
+    y = f(x)
+    # future frames cannot change the past ...
+    y_future = f(x.at[t + 1 :].add(5.0))
+    np.testing.assert_allclose(y[: t + 1], y_future[: t + 1], atol=1e-5)
+    # ... and frames at or before t - WINDOW are outside t's band
+    y_old = f(x.at[: max(t - WINDOW + 1, 0)].add(5.0))
+    np.testing.assert_allclose(y[t], y_old[t], atol=1e-5)
+
+
+def test_per_patch_temporal_keeps_tokens_apart(mods):
+    x = jax.random.normal(jax.random.key(3), (5, 8, D))
+    f = lambda x: mods["temporal"](x, jnp.arange(5))  # noqa: E731
+    y1, y2 = f(x), f(x.at[:, 3].add(5.0))
+    np.testing.assert_allclose(np.delete(y1, 3, axis=1), np.delete(y2, 3, axis=1), atol=1e-5)
+
+
+def test_cross_attention_is_time_aligned(mods):
+    x = jax.random.normal(jax.random.key(4), (4, 8, D))
+    c = jax.random.normal(jax.random.key(5), (4, 3, D))
+    y1, y2 = mods["cross"](x, c), mods["cross"](x, c.at[2].add(3.0))
+    np.testing.assert_allclose(np.delete(y1, 2, axis=0), np.delete(y2, 2, axis=0), atol=1e-6)
+    assert not np.allclose(y1[2], y2[2])
+
+
+def test_ring_append_keeps_last_slots():
+    ring = KVRing.empty(layers=1, slots=3, tokens=2, heads=1, head_dim=4)
+    kv = lambda t0, n: jnp.broadcast_to(jnp.arange(t0, t0 + n, dtype=jnp.float32)[None, :, None, None, None], (1, n, 2, 1, 4))  # noqa: E731
+    ring = ring.append(kv(0, 2), kv(0, 2), jnp.arange(2))
+    np.testing.assert_array_equal(ring.pos, [0, 1, -1])
+    ring = ring.append(kv(2, 5), kv(2, 5), jnp.arange(2, 7))  # longer than the ring: last 3 survive
+    np.testing.assert_array_equal(ring.pos, [6, 4, 5])
+    np.testing.assert_array_equal(ring.k[0, :, 0, 0, 0], [6.0, 4.0, 5.0])
+
+
+@pytest.mark.parametrize("kind", ["temporal", "joint"])
+def test_ring_stepping_equals_full_sequence(mods, kind):
+    """Frame-by-frame attention over the ring (T_c slots) == banded attention over all frames."""
+    mod, n, total = mods[kind], (8 if kind == "temporal" else 3), 10
+    x = jax.random.normal(jax.random.key(6), (total, n, D))
+    full = mod(x, jnp.arange(total))
+    ring = KVRing.empty(1, WINDOW, n, HEADS, D // HEADS)
+
+    @jax.jit
+    def one(ring, xt, t):
+        pos = t[None]
+        q, k, v = mod.project(xt[None], pos)
+        ks, vs, ps = ring.with_new(ring.k[0], ring.v[0], k, v, pos)
+        return mod.attend(q, pos, ks, vs, ps)[0], ring.append(k[None], v[None], pos)
+
+    outs = []
+    for t in range(total):
+        y, ring = one(ring, x[t], jnp.int32(t))
+        outs.append(y)
+    np.testing.assert_allclose(jnp.stack(outs), full, rtol=1e-5, atol=1e-5)
