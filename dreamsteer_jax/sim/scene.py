@@ -36,8 +36,10 @@ PARK_SPACING = 0.4
 
 # External cameras: (position, look-at point, vertical field of view in degrees).
 CAMERAS = {
-    "left": ((1.3, 0.72, 0.9), (0.36, 0.0, 0.2), 50.0),
-    "right": ((1.3, -0.72, 0.9), (0.36, 0.0, 0.2), 50.0),
+    # Close enough that objects span ~8-15 px at 64x64 (a camera 1.2 m+ away left them 3-4 px);
+    # the hand stays in view up to carrying height.
+    "left": ((1.0, 0.52, 0.68), (0.45, 0.0, 0.07), 52.0),
+    "right": ((1.0, -0.52, 0.68), (0.45, 0.0, 0.07), 52.0),
 }
 
 # Contact parameters per pair kind: sliding friction and the MuJoCo pair attributes used.
