@@ -20,16 +20,18 @@ import os
 from pathlib import Path
 from typing import Any
 
+import jax
+import jax.numpy as jnp
 from flax import nnx
 
 from dreamsteer_jax.configs import Config, get_config
+from dreamsteer_jax.models import ModelParams
 from dreamsteer_jax.models import policy as policy_lib
 from dreamsteer_jax.models import value as value_lib
 from dreamsteer_jax.models import vision as vision_lib
 from dreamsteer_jax.steer.pipeline import SteerParams, SteerSystem
+from dreamsteer_jax.models import world_model as wm_lib
 from dreamsteer_jax.train import checkpoint
-from dreamsteer_jax.train.tokenizer_train import load_tokenizer
-from dreamsteer_jax.train.wm_train import load_world_model
 
 FORMAT_VERSION = 1
 COMPONENTS = ("tokenizer", "world_model", "policy", "value")
@@ -84,24 +86,59 @@ def read_manifest(path: str | os.PathLike, cfg: Config) -> dict:
     return manifest
 
 
-def _load_module(cls, cfg, path: str):
-    template = nnx.eval_shape(lambda: cls(cfg, rngs=nnx.Rngs(0)))
-    return checkpoint.load_model(template, path)
+def _cast_params(module: nnx.Module, dtype) -> nnx.Module:
+    """Casts a module's floating ``nnx.Param`` leaves (concrete arrays or abstract shapes) to
+    ``dtype`` in place; statistics and other variables keep their dtype."""
+    params = nnx.state(module, nnx.Param)
+
+    def cast(x):
+        if not jnp.issubdtype(x.dtype, jnp.floating):
+            return x
+        return jax.ShapeDtypeStruct(x.shape, dtype) if isinstance(x, jax.ShapeDtypeStruct) else x.astype(dtype)
+
+    nnx.update(module, jax.tree.map(cast, params))
+    return module
+
+
+MODULES = {"tokenizer": vision_lib.ConvTokenizerNet, "world_model": wm_lib.WorldModel,
+           "policy": policy_lib.FlowPolicyModel, "value": value_lib.ValueModel}
+
+
+def _component_cfg(cfg: Config, component: str):
+    return {"tokenizer": cfg.vision, "world_model": cfg.world_model, "policy": cfg.policy, "value": cfg.value}[component]
+
+
+def load_component(path: str | os.PathLike, cfg: Config, component: str, stored_dtype: str = "float32") -> nnx.Module:
+    """One trained module of a bundle, as float32 (bundles may store parameters in bfloat16)."""
+    cls, ccfg = MODULES[component], _component_cfg(cfg, component)
+    template = _cast_params(nnx.eval_shape(lambda: cls(ccfg, rngs=nnx.Rngs(0))), jnp.dtype(stored_dtype))
+    return _cast_params(checkpoint.load_model(template, str(Path(path) / component)), jnp.float32)
+
+
+def compact_bundle(path: str | os.PathLike, preset: str, dtype: str = "bfloat16") -> None:
+    """Rewrites a float32 bundle's parameters in ``dtype`` (halves the size of shipped checkpoints)."""
+    cfg = get_config(preset)
+    manifest = read_manifest(path, cfg)
+    stored = manifest.get("param_dtype", "float32")
+    for component in COMPONENTS:
+        module = _cast_params(load_component(path, cfg, component, stored), jnp.dtype(dtype))
+        checkpoint.save_model(module, str(Path(path) / component))
+    write_manifest(path, cfg, extra={**{k: v for k, v in manifest.items()
+                                         if k not in ("format_version", "preset", "config", "components")},
+                                      "param_dtype": dtype})
 
 
 def load_bundle(path: str | os.PathLike | None, preset: str) -> tuple[Config, SteerSystem, SteerParams]:
     """Loads a bundle (default: the one shipped for ``preset``) into a steering system."""
     cfg = get_config(preset)
     path = Path(path) if path is not None else bundled_path(preset)
-    read_manifest(path, cfg)
-    vision_params = load_tokenizer(cfg.vision, str(path / "tokenizer"))
-    wm_params = load_world_model(cfg.world_model, str(path / "world_model"))
-    policy, policy_params = policy_lib.FlowPolicy.from_model(
-        _load_module(policy_lib.FlowPolicyModel, cfg.policy, str(path / "policy")))
-    critic, value_params = value_lib.ValueCritic.from_model(
-        _load_module(value_lib.ValueModel, cfg.value, str(path / "value")))
+    stored = read_manifest(path, cfg).get("param_dtype", "float32")
+    modules = {c: load_component(path, cfg, c, stored) for c in COMPONENTS}
+    policy, policy_params = policy_lib.FlowPolicy.from_model(modules["policy"])
+    critic, value_params = value_lib.ValueCritic.from_model(modules["value"])
     system = SteerSystem(policy=policy, vision=vision_lib.ConvTokenizer(cfg.vision), value=critic)
-    params = SteerParams(policy=policy_params, vision=vision_params, world_model=wm_params, value=value_params)
+    params = SteerParams(policy=policy_params, vision=ModelParams.of(modules["tokenizer"]),
+                         world_model=ModelParams.of(modules["world_model"]), value=value_params)
     return cfg, system, params
 
 
@@ -112,10 +149,6 @@ def has_bundle(path: str | os.PathLike | None, preset: str) -> bool:
 
 def random_bundle(preset: str, seed: int = 0) -> tuple[Config, SteerSystem, SteerParams]:
     """Randomly initialised models of a preset (tests, speed benchmarks)."""
-    import jax
-
-    from dreamsteer_jax.models import world_model as wm_lib
-
     cfg = get_config(preset)
     k = jax.random.split(jax.random.key(seed), 4)
     policy = policy_lib.FlowPolicy(cfg.policy)
