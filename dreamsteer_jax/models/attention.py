@@ -66,9 +66,13 @@ def attend(
     k: Float[Array, "B Tk H Dh"],
     v: Float[Array, "B Tk H Dh"],
     mask: Bool[Array, "#B 1 Tq Tk"] | None = None,
+    impl: str | None = None,
 ) -> Float[Array, "B Tq H Dh"]:
-    """Scaled dot-product attention; ``mask`` True = may attend. Every query must see >= 1 key."""
-    return jax.nn.dot_product_attention(q, k, v, mask=mask)
+    """Scaled dot-product attention; ``mask`` True = may attend. Every query must see >= 1 key.
+
+    ``impl``: ``jax.nn.dot_product_attention``'s implementation (None = XLA, which jax 0.11
+    picks by default; "cudnn" = fused kernel on NVIDIA GPUs, bf16/fp16 only)."""
+    return jax.nn.dot_product_attention(q, k, v, mask=mask, implementation=impl)
 
 
 # ---------------------------------------------------------------------------------- modules
@@ -106,9 +110,9 @@ class SpatialAttention(nnx.Module):
     """Self-attention over all visual tokens of one frame (all views), 2-D RoPE over (row, col);
     tokens of absent views are excluded from the keys."""
 
-    def __init__(self, dim: int, num_heads: int, rope_base: float, *, rngs: nnx.Rngs):
+    def __init__(self, dim: int, num_heads: int, rope_base: float, *, impl: str | None = None, rngs: nnx.Rngs):
         self.heads = Heads(dim, num_heads, rngs=rngs)
-        self.rope_base = rope_base
+        self.rope_base, self.impl = rope_base, impl
 
     def __call__(
         self, x: Float[Array, "T N D"], pos: Float[Array, "N 2"], key_mask: Bool[Array, "N"]
@@ -116,7 +120,7 @@ class SpatialAttention(nnx.Module):
         rot = jax.vmap(lambda a: rope(a, pos, self.rope_base))
         q = rot(self.heads.queries(x))
         k, v = self.heads.keys_values(x)
-        o = attend(q, rot(k), v, key_mask[None, None, None, :])
+        o = attend(q, rot(k), v, key_mask[None, None, None, :], self.impl)
         return self.heads.out(o)
 
 
@@ -132,9 +136,11 @@ class TemporalAttention(nnx.Module):
     prefill and one-frame steps share one code path.
     """
 
-    def __init__(self, dim: int, num_heads: int, window: int, rope_base: float, joint: bool, *, rngs: nnx.Rngs):
+    def __init__(
+        self, dim: int, num_heads: int, window: int, rope_base: float, joint: bool, *, impl: str | None = None, rngs: nnx.Rngs
+    ):
         self.heads = Heads(dim, num_heads, rngs=rngs)
-        self.window, self.rope_base, self.joint = window, rope_base, joint
+        self.window, self.rope_base, self.joint, self.impl = window, rope_base, joint, impl
 
     def project(self, x: Float[Array, "T N D"], t_pos: Int[Array, "T"]):
         """Rotated queries, keys and values of a chunk, each [T, N, H, Dh]."""
@@ -155,10 +161,10 @@ class TemporalAttention(nnx.Module):
         if self.joint:  # one sequence of (time, token) pairs
             flat = lambda a: a.reshape(1, -1, *a.shape[2:])  # noqa: E731
             m = jnp.repeat(jnp.repeat(mask, n, axis=0), n, axis=1)
-            o = attend(flat(q), flat(k), flat(v), m[None, None]).reshape(q.shape)
+            o = attend(flat(q), flat(k), flat(v), m[None, None], self.impl).reshape(q.shape)
         else:  # one sequence per token position
             tr = lambda a: jnp.swapaxes(a, 0, 1)  # noqa: E731  [N, T, H, Dh]
-            o = tr(attend(tr(q), tr(k), tr(v), mask[None, None]))
+            o = tr(attend(tr(q), tr(k), tr(v), mask[None, None], self.impl))
         return self.heads.out(o)
 
     def __call__(self, x: Float[Array, "T N D"], t_pos: Int[Array, "T"]) -> Float[Array, "T N D"]:
@@ -169,12 +175,13 @@ class TemporalAttention(nnx.Module):
 class CrossAttention(nnx.Module):
     """Time-aligned cross-attention: visual queries of frame t -> control tokens of frame t."""
 
-    def __init__(self, dim: int, num_heads: int, *, rngs: nnx.Rngs):
+    def __init__(self, dim: int, num_heads: int, *, impl: str | None = None, rngs: nnx.Rngs):
         self.heads = Heads(dim, num_heads, rngs=rngs)
+        self.impl = impl
 
     def __call__(self, x: Float[Array, "T N D"], c: Float[Array, "T A D"]) -> Float[Array, "T N D"]:
         k, v = self.heads.keys_values(c)
-        return self.heads.out(attend(self.heads.queries(x), k, v))
+        return self.heads.out(attend(self.heads.queries(x), k, v, None, self.impl))
 
 
 # ------------------------------------------------------------------------------- KV buffer

@@ -69,6 +69,7 @@ class WorldModelConfig:
     control_hidden: int = 64
     embodiment: str = "franka"
     rope_base: float = 10_000.0
+    attention_impl: str | None = None  # None: XLA; "cudnn": fused kernel (NVIDIA GPU, bf16 only)
 
     def __post_init__(self):
         for f in ("num_views", "grid", "latent_dim", "d_model", "layers", "heads", "context", "control_dim"):
@@ -80,6 +81,8 @@ class WorldModelConfig:
                 f"for 2-D RoPE, got {self.d_model}"
             )
         get_embodiment(self.embodiment)
+        if self.attention_impl not in (None, "xla", "cudnn"):
+            raise ValueError(f"WorldModelConfig.attention_impl: expected None, 'xla' or 'cudnn', got {self.attention_impl!r}")
 
     @property
     def num_patches(self) -> int:
@@ -104,7 +107,7 @@ class WorldModelConfig:
 PRESETS: dict[str, WorldModelConfig] = {
     "tiny": WorldModelConfig(num_views=3, grid=4, latent_dim=32, d_model=64, layers=2, heads=4, context=8),
     "sim": WorldModelConfig(
-        num_views=3, grid=8, latent_dim=64, d_model=256, layers=6, heads=8, context=16, control_hidden=128
+        num_views=3, grid=8, latent_dim=64, d_model=256, layers=4, heads=8, context=16, control_hidden=128
     ),
     "paper": WorldModelConfig(
         num_views=3, grid=16, latent_dim=1024, d_model=1536, layers=8, heads=24, context=16, control_dim=16,
@@ -140,13 +143,13 @@ class Block(nnx.Module):
     """One pre-norm layer: spatial + temporal (visual), temporal + MLP (control), cross, MLP."""
 
     def __init__(self, cfg: WorldModelConfig, *, rngs: nnx.Rngs):
-        d, h, b = cfg.d_model, cfg.heads, cfg.rope_base
+        d, h, b, impl = cfg.d_model, cfg.heads, cfg.rope_base, cfg.attention_impl
         norm = lambda: nnx.LayerNorm(d, rngs=rngs)  # noqa: E731
-        self.n_spatial, self.spatial = norm(), SpatialAttention(d, h, b, rngs=rngs)
-        self.n_temporal, self.temporal = norm(), TemporalAttention(d, h, cfg.context, b, joint=False, rngs=rngs)
-        self.n_ctl, self.ctl_temporal = norm(), TemporalAttention(d, h, cfg.context, b, joint=True, rngs=rngs)
+        self.n_spatial, self.spatial = norm(), SpatialAttention(d, h, b, impl=impl, rngs=rngs)
+        self.n_temporal, self.temporal = norm(), TemporalAttention(d, h, cfg.context, b, joint=False, impl=impl, rngs=rngs)
+        self.n_ctl, self.ctl_temporal = norm(), TemporalAttention(d, h, cfg.context, b, joint=True, impl=impl, rngs=rngs)
         self.n_ctl_mlp, self.ctl_mlp = norm(), FeedForward(d, cfg.mlp_ratio, rngs=rngs)
-        self.n_cross_q, self.n_cross_kv, self.cross = norm(), norm(), CrossAttention(d, h, rngs=rngs)
+        self.n_cross_q, self.n_cross_kv, self.cross = norm(), norm(), CrossAttention(d, h, impl=impl, rngs=rngs)
         self.n_mlp, self.mlp = norm(), FeedForward(d, cfg.mlp_ratio, rngs=rngs)
 
     def __call__(self, x, c, t_pos, pos2d, key_mask, mem):
