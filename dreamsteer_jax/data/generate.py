@@ -13,8 +13,9 @@ first success and masked (``valid=False``) after that, so datasets do not fill u
 
 from __future__ import annotations
 
+import functools
 import time
-from typing import Any
+from typing import Any, Sequence
 
 import jax
 import jax.numpy as jnp
@@ -38,21 +39,26 @@ def executed_action(env: Env, action: jax.Array) -> jax.Array:
     return jnp.concatenate([dp, drot, jnp.clip(a[6:7], 0.0, 1.0)])
 
 
-def make_recorder(env: Env, kind: str, noise_scale: float = 1.0, steps: int | None = None):
-    """A pure single-episode recorder ``record(rng) -> dict of per-step arrays [T, ...]``."""
-    policy = expert_lib.POLICIES[kind] if kind in expert_lib.POLICIES else None
-    if policy is None:
-        raise KeyError(f"data kind {kind!r} unknown; valid: {sorted(expert_lib.POLICIES)}")
-    noise = expert_lib.policy_noise(kind, noise_scale)
+def make_recorder(env: Env, kinds: Sequence[str], noise_scale: float = 1.0, steps: int | None = None):
+    """A pure single-episode recorder ``record(rng, kind_index) -> dict of per-step arrays [T, ...]``.
+
+    ``kind_index`` (traced) picks the data policy among ``kinds`` with ``lax.switch``, so one
+    compiled recorder serves a batch that mixes data kinds.
+    """
+    unknown = [k for k in kinds if k not in expert_lib.POLICIES]
+    if unknown or not kinds:
+        raise KeyError(f"data kinds {list(kinds)}: unknown {unknown}; valid: {sorted(expert_lib.POLICIES)}")
+    branches = [functools.partial(_act, env, expert_lib.POLICIES[k], expert_lib.policy_noise(k, noise_scale))
+                for k in kinds]
     steps = int(steps or env.cfg.episode_length)
 
-    def record(rng):
+    def record(rng, kind_index):
         state = env.reset(rng)
 
         def body(s, t):
             obs = env.observe(s)
             priv = env.privileged(s)
-            a = executed_action(env, policy(env, s, jax.random.fold_in(rng, t), noise))
+            a = executed_action(env, jax.lax.switch(kind_index, branches, s, jax.random.fold_in(rng, t)))
             s_next = env.step(s, a)
             rec = dict(images=obs.images, view_mask=obs.view_mask, joint_pos=obs.joint_pos, ee_pos=obs.ee_pos,
                        ee_quat=obs.ee_quat, gripper_width=obs.gripper_width, actions=a,
@@ -74,37 +80,43 @@ def make_recorder(env: Env, kind: str, noise_scale: float = 1.0, steps: int | No
     return record
 
 
-def generate_dataset(kind: str, task: str, episodes: int, out: str, preset: str = "tiny", seed: int = 0,
-                     batch: int = 64, objects: str | None = None, noise_scale: float = 1.0,
+def _act(env, policy, noise, state, rng):
+    return policy(env, state, rng, noise)
+
+
+def generate_dataset(kind: str | Sequence[str], task: str, episodes: int, out: str, preset: str = "tiny",
+                     seed: int = 0, batch: int = 64, objects: str | None = None, noise_scale: float = 1.0,
                      progress: bool = True) -> dict[str, Any]:
-    """Runs ``episodes`` episodes in batches of ``batch`` environments and writes one shard per batch."""
+    """Runs ``episodes`` episodes in batches of ``batch`` environments and writes one shard per batch.
+
+    ``kind``: one data kind or several; episode i uses ``kinds[i % len(kinds)]`` (one compile)."""
+    kinds = [kind] if isinstance(kind, str) else list(kind)
     from dreamsteer_jax.sim.catalogue import load_catalogue
 
     if episodes < 1 or batch < 1:
         raise ValueError(f"generate: episodes and batch must be >= 1, got {episodes} and {batch}")
     env = make_env(task, preset, load_catalogue(objects) if objects else None)
-    record = jax.jit(jax.vmap(make_recorder(env, kind, noise_scale)))
+    record = jax.jit(jax.vmap(make_recorder(env, kinds, noise_scale)))
+    kind_of = np.arange(episodes) % len(kinds)
     batch = min(batch, episodes)
-    writer = ShardWriter(out, config={"kind": kind, "task": task, "preset": preset, "seed": seed,
+    writer = ShardWriter(out, config={"kinds": kinds, "task": task, "preset": preset, "seed": seed,
                                       "noise_scale": noise_scale, "control_dt": env.cfg.control_dt,
                                       "views": list(env.cfg.render.views), "object_names": list(env.object_names)})
     keys = jax.random.split(jax.random.key(seed), episodes)
     t0 = time.time()
-    for start in tqdm(range(0, episodes, batch), desc=f"generate {kind}/{task}", disable=not progress):
-        chunk = keys[start:start + batch]
-        n = chunk.shape[0]
-        if n < batch:  # one compiled shape: pad with repeats, drop them after
-            chunk = jnp.concatenate([chunk, keys[: batch - n]])
-        rec = jax.device_get(record(chunk))
+    for start in tqdm(range(0, episodes, batch), desc=f"generate {'+'.join(kinds)}/{task}", disable=not progress):
+        idx = np.arange(start, start + batch) % episodes  # one compiled shape: the last batch wraps
+        n = min(batch, episodes - start)
+        rec = jax.device_get(record(keys[idx], jnp.asarray(kind_of[idx], jnp.int32)))
         rec = {k: np.asarray(v)[:n] for k, v in rec.items()}
         arrays = {k: rec[k] for k in ("images", "view_mask", "joint_pos", "ee_pos", "ee_quat", "gripper_width",
                                       "actions", "joint_targets", "progress", "success", "valid")}
         arrays = {k: v.astype(np.float32) if v.dtype == np.float64 else v for k, v in arrays.items()}
         arrays["object_id"] = rec["object_id"]
         arrays["episode_success"] = rec["episode_success"].astype(bool)
-        meta = [{"instruction": env.task.instruction(int(o), int(r)), "task": task, "kind": kind,
+        meta = [{"instruction": env.task.instruction(int(o), int(r)), "task": task, "kind": kinds[k],
                  "object": env.object_names[int(o)]}
-                for o, r in zip(rec["target_object"], rec["receptacle"])]
+                for o, r, k in zip(rec["target_object"], rec["receptacle"], kind_of[idx[:n]])]
         writer.add(arrays, meta)
     manifest = read_manifest(out)
     manifest["wall_s"] = time.time() - t0

@@ -96,11 +96,14 @@ def make_episode(env, system: SteerSystem, steer_cfg: SteerConfig, execute_steps
 
 def run_episodes(env, system: SteerSystem, params: SteerParams, steer_cfg: SteerConfig, execute_steps: int,
                  tokenizer: text_lib.Tokenizer, methods: Method | list[Method], num_episodes: int, seed: int = 0,
-                 num_samples: int | None = None, batch: int = 256, record: bool = False) -> EpisodeResult:
+                 num_samples: int | None = None, batch: int = 256, record: bool = False,
+                 rng_index: np.ndarray | None = None) -> EpisodeResult:
     """Runs ``num_episodes`` episodes, ``batch`` environments at a time (one compile); numpy results.
 
     ``methods``: one ``Method`` for every episode, or a list with one per episode (then
-    ``num_episodes`` must equal its length): episode i runs ``methods[i]`` with rng i.
+    ``num_episodes`` must equal its length): episode i runs ``methods[i]``.
+    ``rng_index``: episode i uses episode key ``rng_index[i]`` (default i). Giving two methods the
+    same indices runs them from identical initial scenes (paired comparison).
     """
     num_samples = steer_cfg.max_samples if num_samples is None else num_samples
     if not 1 <= num_samples <= steer_cfg.max_samples:
@@ -114,7 +117,10 @@ def run_episodes(env, system: SteerSystem, params: SteerParams, steer_cfg: Steer
     table = jnp.asarray(instruction_table(env, tokenizer))
     episode = make_episode(env, system, steer_cfg, execute_steps, record)
     run = jax.jit(jax.vmap(episode, in_axes=(None, 0, None, None, 0)))
-    rngs = jax.random.split(jax.random.key(seed), num_episodes)
+    rng_index = np.arange(num_episodes) if rng_index is None else np.asarray(rng_index)
+    if rng_index.shape != (num_episodes,):
+        raise ValueError(f"rng_index: expected shape ({num_episodes},), got {rng_index.shape}")
+    rngs = jax.random.split(jax.random.key(seed), int(rng_index.max()) + 1)[rng_index]
     batch = min(batch, num_episodes)
     outs = []
     for start in range(0, num_episodes, batch):

@@ -1,0 +1,138 @@
+"""Builds the `sim` checkpoint bundle end to end on one GPU: data -> tokenizer -> policy -> value ->
+world model -> bundle, then a first steered-vs-unsteered check on held-out objects.
+
+    python experiments/build_sim_bundle.py --out runs/sim_bundle --results results
+
+Data (all generated here with MJX; nothing is downloaded):
+  policy data   noisy_expert demonstrations on `policy_train` (narrow: cubes only)
+  world data    expert + noisy_expert + play + primitives on `world_train` (broad procedural
+                objects, never the held-out ones) plus the policy data
+The policy trains on the policy data only; tokenizer, value and world model on the world data.
+Writes `<results>/bundle_training.json` (+ .md) with data sizes, losses, PSNR and timings.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import os
+import shutil
+import time
+from pathlib import Path
+
+import tyro
+
+
+@dataclasses.dataclass(frozen=True)
+class Args:
+    out: str = "runs/sim_bundle"
+    data: str = "runs/sim_data"
+    results: str = "results"
+    preset: str = "sim"
+    seed: int = 0
+    policy_episodes: int = 384
+    world_episodes: int = 256  # per data kind
+    gen_batch: int = 128
+    tokenizer_steps: int | None = None  # None: the preset's schedule
+    policy_steps: int | None = None
+    value_steps: int | None = None
+    world_model_steps: int | None = None
+    check_trials: int = 64  # per method, heldout_ood, for the first policy vs full comparison
+    compact: bool = True  # store bundle parameters in bfloat16
+
+
+def main(args: Args) -> None:
+    from dreamsteer_jax.bundle import compact_bundle
+    from dreamsteer_jax.data.generate import generate_dataset
+    from dreamsteer_jax.eval.report import run_meta, write_results
+    from dreamsteer_jax.train.entry import finalize_bundle, train_component
+
+    t_start = time.time()
+    timings, rows = {}, []
+    data = Path(args.data)
+    world_kinds = ("expert", "noisy_expert", "play", "primitives")
+    specs = [(("noisy_expert",), "policy_train", args.policy_episodes, "policy"),
+             (world_kinds, "world_train", args.world_episodes * len(world_kinds), "world")]
+    dirs = {}
+    for i, (kind, task, n, role) in enumerate(specs):
+        t0 = time.time()
+        d = data / f"{role}_{task}"
+        if d.exists():
+            shutil.rmtree(d)
+        m = generate_dataset(kind, task, n, str(d), preset=args.preset, seed=args.seed * 100 + i,
+                             batch=args.gen_batch)
+        dirs.setdefault(role, []).append(str(d))
+        succ = _episode_success_rate(str(d))
+        rows.append({"stage": f"generate {'+'.join(kind)}/{task}", "episodes": m["episodes"], "success_rate": succ,
+                     "wall_s": time.time() - t0})
+        print(rows[-1], flush=True)
+    world = dirs["world"] + dirs["policy"]
+    out = args.out
+    steps = {"tokenizer": args.tokenizer_steps, "policy": args.policy_steps, "value": args.value_steps,
+             "world-model": args.world_model_steps}
+    for component, ds in (("tokenizer", world), ("policy", dirs["policy"]), ("value", world), ("world-model", world)):
+        t0 = time.time()
+        history = train_component(component, args.preset, ds, out, steps=steps[component], seed=args.seed)
+        last = history[-1] if history else {}
+        rows.append({"stage": f"train {component}", "steps": last.get("step"), "loss": last.get("loss"),
+                     "steps_per_s": last.get("steps_per_s"), "wall_s": time.time() - t0,
+                     **({"psnr_train": last["psnr"]} if "psnr" in last else {})})
+        print(rows[-1], flush=True)
+    shutil.rmtree(Path(out) / "runs", ignore_errors=True)  # resumable run state; the bundle keeps parameters
+    finalize_bundle(out, args.preset, extra={"data": {r: [Path(p).name for p in ps] for r, ps in dirs.items()}})
+    if args.compact:
+        compact_bundle(out, args.preset)
+    check = _first_check(out, args.preset, args.check_trials, args.seed)
+    rows += check
+    for r in check:
+        print(r, flush=True)
+    summary = {"bundle_mb": _size_mb(out),
+               "check": {r["method"]: r["rate"] for r in check}}
+    meta = run_meta("bundle_training", args.preset, args.seed, wall_s=time.time() - t_start,
+                    config=dataclasses.asdict(args))
+    write_results("bundle_training", rows, summary, meta, args.results)
+
+
+def _episode_success_rate(path: str) -> float:
+    import numpy as np
+
+    from dreamsteer_jax.data.shards import load_shard, read_manifest
+
+    m = read_manifest(path)
+    succ = [np.asarray(load_shard(path, s["name"])[0]["episode_success"]) for s in m["shards"]]
+    return float(np.concatenate(succ).mean())
+
+
+def _first_check(bundle: str, preset: str, trials: int, seed: int) -> list[dict]:
+    """policy vs full on heldout_ood, both in one compiled batch (per-episode traced methods)."""
+    import numpy as np
+
+    from dreamsteer_jax.bundle import load_bundle
+    from dreamsteer_jax.eval.closed_loop import run_episodes
+    from dreamsteer_jax.eval.metrics import rate_row
+    from dreamsteer_jax.models import text as text_lib
+    from dreamsteer_jax.sim.env import make_env
+    from dreamsteer_jax.steer.pipeline import SteerConfig, method
+
+    cfg, system, params = load_bundle(bundle, preset)
+    env = make_env("heldout_ood", cfg.env)
+    names = ["policy", "full"]
+    methods = [method(n)[1] for n in names for _ in range(trials)]
+    t0 = time.time()
+    res = run_episodes(env, system, params, SteerConfig(scorer="world_model"), cfg.execute_steps,
+                       text_lib.Tokenizer.from_config(cfg.policy.text), methods, len(methods), seed=seed,
+                       batch=len(methods), rng_index=np.tile(np.arange(trials), len(names)))
+    wall = time.time() - t0
+    rows = []
+    for i, n in enumerate(names):
+        s = res.success[i * trials:(i + 1) * trials]
+        rows.append({"stage": "first check heldout_ood", "method": n, **rate_row(int(s.sum()), trials),
+                     "wall_s": wall})
+    return rows
+
+
+def _size_mb(path: str) -> float:
+    return sum(f.stat().st_size for f in Path(path).rglob("*") if f.is_file()) / 2**20
+
+
+if __name__ == "__main__":
+    main(tyro.cli(Args))
