@@ -82,12 +82,12 @@ _TRAIN = {
         value=_tc(steps=30, batch_size=8, lr=1e-3, warmup_steps=3, log_every=5, ckpt_every=15),
         wm_loss=wm_losses.PRESETS["tiny"], wm_window=6,
     ),
-    "sim": TrainSchedule(
-        tokenizer=_tc(steps=3000, batch_size=64, lr=1e-3, warmup_steps=200, log_every=50, ckpt_every=1000),
-        world_model=_tc(steps=6000, batch_size=32, lr=3e-4, warmup_steps=300, log_every=50, ckpt_every=1000, bf16=True),
-        policy=_tc(steps=6000, batch_size=64, lr=3e-4, warmup_steps=300, log_every=50, ckpt_every=1000),
-        value=_tc(steps=3000, batch_size=64, lr=3e-4, warmup_steps=200, log_every=50, ckpt_every=1000),
-        wm_loss=wm_losses.WMLossConfig(h_rollout=4, tf_only_steps=2000, ramp_steps=2000, max_open_loop_fraction=0.5),
+    "sim": TrainSchedule(  # sized to train all four on one H100 inside one 10-minute job
+        tokenizer=_tc(steps=2000, batch_size=64, lr=1e-3, warmup_steps=100, log_every=50, ckpt_every=1000),
+        world_model=_tc(steps=2500, batch_size=32, lr=3e-4, warmup_steps=200, log_every=50, ckpt_every=500, bf16=True),
+        policy=_tc(steps=4000, batch_size=64, lr=3e-4, warmup_steps=200, log_every=50, ckpt_every=1000),
+        value=_tc(steps=2000, batch_size=64, lr=3e-4, warmup_steps=100, log_every=50, ckpt_every=1000),
+        wm_loss=wm_losses.WMLossConfig(h_rollout=4, tf_only_steps=800, ramp_steps=800, max_open_loop_fraction=0.5),
         wm_window=8,
     ),
     "paper": TrainSchedule(
