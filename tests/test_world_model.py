@@ -94,8 +94,10 @@ def test_causality(params, fns, t, seed):
 
 
 @pytest.mark.parametrize("tctx,h", [(1, 4), (4, 9)])  # 4 + 9 - 1 = 12 frames > T_c = 8: the ring wraps
-def test_cached_rollout_equals_recompute(params, fns, tctx, h):
-    z, ctl = latents(tctx, seed=tctx), controls(tctx - 1 + h, tctx, seed=h)
+@given(seed=st.integers(0, 10_000))
+@settings(max_examples=4, deadline=None)
+def test_cached_rollout_equals_recompute(params, fns, tctx, h, seed):
+    z, ctl = latents(tctx, seed=seed), controls(tctx - 1 + h, tctx, seed=seed)
     cached = fns["rollout"](params, z, ctl, ALL)
     recomputed = fns["recompute"](params, z, ctl, ALL)
     chex.assert_shape(cached, (h, V, P, DX))
@@ -110,24 +112,31 @@ def test_one_step_rollout_is_the_last_teacher_forced_prediction(params, fns):
     )
 
 
-def test_masked_views_do_not_change_present_views(params, fns):
-    mask = jnp.array([True, False, True])  # 'right' absent, as the tiny preset renders
-    z, ctl = latents(5), controls(5)
+@given(absent=st.integers(0, V - 1), seed=st.integers(0, 10_000))
+@settings(max_examples=4, deadline=None)
+def test_masked_views_do_not_change_present_views(params, fns, absent, seed):
+    mask = ALL.at[absent].set(False)
+    keep = [v for v in range(V) if v != absent]
+    z, ctl = latents(5, seed), controls(5, seed=seed)
+    noise = jax.random.normal(jax.random.key(seed + 1), z[:, absent].shape)
     out = fns["forward"](params, z, ctl, mask)
-    out2 = fns["forward"](params, z.at[:, 1].set(7.0), ctl, mask)
-    np.testing.assert_allclose(out[:, 0], out2[:, 0], atol=1e-6)
-    np.testing.assert_array_equal(out[:, 1], 0.0)
-    rc = controls(2 + 4, 3)
+    out2 = fns["forward"](params, z.at[:, absent].set(noise), ctl, mask)
+    np.testing.assert_allclose(out[:, keep], out2[:, keep], atol=1e-5)
+    np.testing.assert_array_equal(out[:, absent], 0.0)
+    rc = controls(2 + 4, 3, seed=seed)
     r1 = fns["rollout"](params, z[:3], rc, mask)
-    r2 = fns["rollout"](params, z[:3].at[:, 1].set(-3.0), rc, mask)
-    np.testing.assert_allclose(r1[:, 0], r2[:, 0], atol=1e-6)
-    assert not np.allclose(out[:, 0], fns["forward"](params, z, ctl, ALL)[:, 0], atol=1e-4)  # view 1 matters when present
+    r2 = fns["rollout"](params, z[:3].at[:, absent].set(noise[:3]), rc, mask)
+    np.testing.assert_allclose(r1[:, keep], r2[:, keep], atol=1e-5)
+    # the view does matter when present
+    assert not np.allclose(out[:, keep], fns["forward"](params, z, ctl, ALL)[:, keep], atol=1e-4)
 
 
-def test_vmap_over_candidates_equals_loop(params, fns):
+@given(seed=st.integers(0, 10_000))
+@settings(max_examples=3, deadline=None)
+def test_vmap_over_candidates_equals_loop(params, fns, seed):
     tctx, h, c = 3, 5, 3
-    z = latents(tctx)
-    base = controls(tctx - 1 + h, tctx)
+    z = latents(tctx, seed)
+    base = controls(tctx - 1 + h, tctx, seed=seed)
     chunks = jnp.stack([base["actions"][tctx - 1 :] * s for s in (1.0, -1.0, 2.0)])
     per = [dict(base, actions=jnp.concatenate([base["actions"][: tctx - 1], ch])) for ch in chunks]
     stacked = jax.tree.map(lambda *xs: jnp.stack(xs), *per)

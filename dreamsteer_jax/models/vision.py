@@ -110,7 +110,7 @@ class ConvTokenizerNet(nnx.Module):
     def encode(self, images: UInt8[Array, "V h w 3"]) -> Float[Array, "V P Dx"]:
         cfg = self.cfg
         check_images(images, cfg)
-        x = images.astype(jnp.float32) / 255.0
+        x = (images.astype(jnp.float32) / 255.0).astype(self.stem.kernel.dtype)  # compute in the params' dtype
         x = self.patchify(jax.nn.gelu(self.stem(x)))  # [V, g, g, C]
         for blk in self.enc_blocks:
             x = blk(x)

@@ -272,6 +272,7 @@ class WorldModel(nnx.Module):
         t = z.shape[0]
         check_controls(self.embodiment, controls, {f: t for f in self.embodiment.fields})
         out, _ = self._core(z, controls, view_mask, jnp.arange(t, dtype=jnp.int32), None)
+        chex.assert_shape(out, z.shape)
         return out
 
     __call__ = forward
@@ -309,7 +310,9 @@ class WorldModel(nnx.Module):
         """Autoregressive H-step imagination with the KV cache (``lax.scan`` over steps)."""
         tctx, h, full = self._rollout_controls(z_context, controls, view_mask, horizon)
         cache = self.prefill(z_context[: tctx - 1], _slice(full, 0, tctx - 1), view_mask)
-        return self._steps(cache, z_context[tctx - 1], _slice(full, tctx - 1, tctx - 1 + h))
+        out = self._steps(cache, z_context[tctx - 1], _slice(full, tctx - 1, tctx - 1 + h))
+        chex.assert_shape(out, (h, *z_context.shape[1:]))
+        return out
 
     def rollout_candidates(
         self,
@@ -339,7 +342,9 @@ class WorldModel(nnx.Module):
             full = imagined_controls(emb, ctl, tctx)
             return self._steps(cache, z_context[tctx - 1], _slice(full, tctx - 1, ctl[emb.action_field].shape[0]))
 
-        return jax.vmap(one)(chunks)
+        out = jax.vmap(one)(chunks)
+        chex.assert_shape(out, (chunks.shape[0], chunks.shape[1], *z_context.shape[1:]))
+        return out
 
     def rollout_recompute(
         self, z_context: Float[Array, "Tctx V P Dx"], controls: Controls, view_mask: Bool[Array, "V"], horizon: int | None = None
