@@ -139,9 +139,9 @@ def _to_uint8(x: Float[Array, "..."]) -> UInt8[Array, "..."]:
     return jnp.clip(jnp.round(x * 255.0), 0, 255).astype(jnp.uint8)
 
 
-def imagine(system: SteerSystem, params: SteerParams, obs: Observation, actions: Float[Array, "C H 7"],
-            score_view: int) -> UInt8[Array, "C H h w 3"]:
-    """Decoded imagined frames of the scored view for every candidate (one shared context frame)."""
+def imagine_latents(system: SteerSystem, params: SteerParams, obs: Observation,
+                    actions: Float[Array, "C H 7"]) -> Float[Array, "C H V P Dx"]:
+    """World-model rollouts of every candidate from one shared context frame (the observation)."""
     z0 = system.vision.encode(params.vision, obs.images)  # [V, P, Dx]
     context_controls = {
         "actions": jnp.zeros((0, actions.shape[-1]), actions.dtype),
@@ -149,21 +149,32 @@ def imagine(system: SteerSystem, params: SteerParams, obs: Observation, actions:
         "ee_quat": obs.ee_quat[None],
         "gripper_width": obs.gripper_width[None],
     }
-    z_hat = wm_lib.rollout_candidates(params.world_model, z0[None], context_controls, actions, obs.view_mask)
-    # The decoder contract is per frame [V, P, Dx]; only the scored view is kept.
-    decoded = jax.vmap(jax.vmap(lambda z: system.vision.decode(params.vision, z)[score_view]))(z_hat)
+    return wm_lib.rollout_candidates(params.world_model, z0[None], context_controls, actions, obs.view_mask)
+
+
+def decode_view(system: SteerSystem, params: SteerParams, z: Float[Array, "C H V P Dx"], view: int
+                ) -> UInt8[Array, "C H h w 3"]:
+    """Decoded frames of one view. The decoder contract is per frame [V, P, Dx]; one view is kept."""
+    decoded = jax.vmap(jax.vmap(lambda zt: system.vision.decode(params.vision, zt)[view]))(z)
     return _to_uint8(decoded)
 
 
-def true_rollouts(env, env_state, actions: Float[Array, "C H 7"], score_view: int):
+def imagine(system: SteerSystem, params: SteerParams, obs: Observation, actions: Float[Array, "C H 7"],
+            score_view: int) -> UInt8[Array, "C H h w 3"]:
+    """Decoded imagined frames of the scored view for every candidate."""
+    return decode_view(system, params, imagine_latents(system, params, obs, actions), score_view)
+
+
+def true_rollouts(env, env_state, actions: Float[Array, "C H 7"]):
     """Rolls every candidate out in the true simulator from copies of ``env_state``.
 
-    Returns frames of the scored view [C, H, h, w, 3] (uint8) and privileged progress [C, H]."""
+    Returns the observed images after each step [C, H, V, h, w, 3] (uint8) and privileged progress
+    [C, H]."""
 
     def one(chunk):
         def body(state, a):
             state = env.step(state, a)
-            return state, (env.observe(state).images[score_view], env.privileged(state).progress)
+            return state, (env.observe(state).images, env.privileged(state).progress)
 
         _, (frames, progress) = jax.lax.scan(body, env_state, chunk)
         return frames, progress
@@ -183,7 +194,8 @@ def score_candidates(system: SteerSystem, cfg: SteerConfig, params: SteerParams,
         if env_state is None or system.env is None:
             raise ValueError("scorer 'oracle' rolls candidates out in the true simulator: it needs system.env "
                              "and env_state")
-        frames, progress = true_rollouts(system.env, env_state, cands.actions, cfg.score_view)
+        frames, progress = true_rollouts(system.env, env_state, cands.actions)
+        frames = frames[:, :, cfg.score_view]
     current = jnp.broadcast_to(obs.images[cfg.score_view], (c, 1, *frames.shape[2:]))
     clips = jnp.concatenate([current, frames], axis=1)  # [C, H+1, h, w, 3]; o_hat[t] = o_t
     scores = jax.vmap(system.value.trajectory_score, in_axes=(None, 0, None))(params.value, clips, tokens)

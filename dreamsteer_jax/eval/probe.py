@@ -1,0 +1,77 @@
+"""Open-loop probes of the learned components against the true simulator, from the same states
+and the same candidate chunks (the basis of wm_quality, value_quality and wm_consistency).
+
+``make_probe(env, system, cfg)`` returns a pure single-state ``probe(params, state, tokens, rng)``:
+it samples the steering candidates (K policy samples + 8 primitives), rolls each out both in the
+true simulator and in the world model, and returns per candidate and step:
+
+  mse_world_model [C, H]  latent MSE between imagined latents and the encoded true frames
+  mse_copy_last   [C, H]  the same for the copy-last-frame baseline (z_hat[t] = z_0)
+  score_real      [C]     value trajectory score of the true frames (scored view)
+  score_imagined  [C]     value trajectory score of the decoded imagined frames
+  gain            [C]     true privileged progress gain over the chunk
+  real / imagined [C, H, h, w, 3] frames of the scored view (for videos)
+
+``probe_states`` drives a batch of held-out episodes with the noisy expert for a few steps so the
+probed states cover reach, grasp and transport, not only the initial scene.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from dreamsteer_jax.steer.candidates import build_candidates, gripper_command_of
+from dreamsteer_jax.steer.pipeline import SteerConfig, SteerParams, SteerSystem, decode_view, imagine_latents, true_rollouts
+
+
+def make_probe(env, system: SteerSystem, cfg: SteerConfig):
+    def probe(params: SteerParams, state, tokens, rng):
+        obs = env.observe(state)
+        chunks = system.policy.sample(params.policy, obs, tokens, rng, cfg.max_samples)
+        cands = build_candidates(chunks, jnp.int32(cfg.max_samples), jnp.asarray(True), jnp.asarray(True),
+                                 cfg.primitive_displacement, gripper_command_of(obs.gripper_width, cfg.open_width))
+        images, progress = true_rollouts(env, state, cands.actions)  # [C, H, V, h, w, 3], [C, H]
+        encode = lambda im: system.vision.encode(params.vision, im)  # noqa: E731
+        z_true = jax.vmap(jax.vmap(encode))(images)
+        z0 = encode(obs.images)
+        z_hat = imagine_latents(system, params, obs, cands.actions)
+        w = obs.view_mask.astype(jnp.float32)[None, None, :, None, None]
+        denom = jnp.sum(w) * z0.shape[-2] * z0.shape[-1]
+        mse = lambda a: jnp.sum(((a - z_true) ** 2) * w, axis=(2, 3, 4)) / denom  # noqa: E731
+        v = cfg.score_view
+        real = images[:, :, v]
+        imagined = decode_view(system, params, z_hat, v)
+        current = jnp.broadcast_to(obs.images[v], (real.shape[0], 1, *real.shape[2:]))
+        score = jax.vmap(system.value.trajectory_score, in_axes=(None, 0, None))
+        return dict(
+            mse_world_model=mse(z_hat), mse_copy_last=mse(jnp.broadcast_to(z0, z_true.shape)),
+            score_real=score(params.value, jnp.concatenate([current, real], 1), tokens),
+            score_imagined=score(params.value, jnp.concatenate([current, imagined], 1), tokens),
+            gain=progress[:, -1] - env.privileged(state).progress, real=real, imagined=imagined,
+            source=cands.source,
+        )
+
+    return probe
+
+
+def probe_states(env, rngs: jax.Array, advance_steps: np.ndarray):
+    """Initial states advanced by ``advance_steps[i]`` noisy-expert control steps (vmapped)."""
+    from dreamsteer_jax.sim import expert as expert_lib
+
+    noise = expert_lib.policy_noise("noisy_expert")
+    max_steps = int(np.max(advance_steps))
+
+    def one(rng, n):
+        state = env.reset(rng)
+
+        def body(s, t):
+            a = expert_lib.expert_action(env, s, jax.random.fold_in(rng, 10_000 + t), noise)
+            s_next = env.step(s, a)
+            return jax.tree.map(lambda x, y: jnp.where(t < n, x, y), s_next, s), None
+
+        state, _ = jax.lax.scan(body, state, jnp.arange(max_steps))
+        return state
+
+    return jax.jit(jax.vmap(one))(rngs, jnp.asarray(advance_steps))

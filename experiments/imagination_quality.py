@@ -1,0 +1,148 @@
+"""World-model quality, value quality and real-vs-imagined consistency on held-out objects.
+
+    python experiments/imagination_quality.py --checkpoints runs/sim_bundle --states 256
+
+From held-out (`heldout_ood`) states along noisy-expert episodes, every steering candidate
+(K=5 policy samples + 8 primitives, H=10) is rolled out both in the true simulator and in the
+world model. Writes:
+  results/wm_quality.json      latent MSE per rollout step 1..10, world model vs copy-last-frame
+                               (+ wm_quality.png, wm_rollouts.gif: true | imagined, scored view)
+  results/value_quality.json   Spearman of value trajectory scores (true frames) with the true
+                               progress gain; pairwise ranking accuracy among chunks of one state
+  results/wm_consistency.json  value scores on real vs imagined clips: Pearson r (95% CI), Spearman
+and the tokenizer's reconstruction PSNR on the held-out frames (in wm_quality's summary).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+
+import tyro
+
+
+@dataclasses.dataclass(frozen=True)
+class Args:
+    checkpoints: str | None = None  # bundle folder; default: the one shipped for the preset
+    preset: str = "sim"
+    task: str = "heldout_ood"
+    states: int = 256
+    batch: int = 64
+    seed: int = 0
+    results: str = "results"
+    videos: int = 4  # candidates shown in wm_rollouts.gif
+
+
+def main(args: Args) -> None:
+    import jax
+    import jax.numpy as jnp
+    import numpy as np
+
+    from dreamsteer_jax.bundle import load_bundle
+    from dreamsteer_jax.eval.closed_loop import instruction_table
+    from dreamsteer_jax.eval.metrics import pearson, spearman
+    from dreamsteer_jax.eval.probe import make_probe, probe_states
+    from dreamsteer_jax.eval.report import run_meta, write_results
+    from dreamsteer_jax.models import text as text_lib
+    from dreamsteer_jax.sim.env import make_env
+    from dreamsteer_jax.steer.pipeline import SteerConfig
+    from dreamsteer_jax.train.tokenizer_train import evaluate_psnr
+    from dreamsteer_jax.train.value_train import pairwise_ranking_accuracy
+
+    t0 = time.time()
+    cfg, system, params = load_bundle(args.checkpoints, args.preset)
+    env = make_env(args.task, cfg.env)
+    table = jnp.asarray(instruction_table(env, text_lib.Tokenizer.from_config(cfg.policy.text)))
+    probe = jax.jit(jax.vmap(make_probe(env, system, SteerConfig()), in_axes=(None, 0, 0, 0)))
+    keys = jax.random.split(jax.random.key(args.seed), 2 * args.states)
+    advance = np.tile(np.array([0, 15, 30, 45]), args.states // 4 + 1)[: args.states]
+    outs, psnrs = [], []
+    for start in range(0, args.states, args.batch):
+        sl = slice(start, start + args.batch)
+        states = probe_states(env, keys[:args.states][sl], advance[sl])
+        tokens = table[states.target_object, states.receptacle]
+        out = jax.device_get(probe(params, states, tokens, keys[args.states:][sl]))
+        outs.append(out)
+        obs = jax.device_get(jax.jit(jax.vmap(env.observe))(states))
+        psnrs.append(evaluate_psnr(params.vision, np.asarray(obs.images), np.asarray(obs.view_mask)))
+        print(f"probed {start + args.batch}/{args.states} states, {time.time() - t0:.0f} s", flush=True)
+    res = {k: np.concatenate([o[k] for o in outs]) for k in outs[0]}
+    n_states, c, h = res["mse_world_model"].shape
+    meta = lambda name: run_meta(name, args.preset, args.seed, time.time() - t0, config=dataclasses.asdict(args))  # noqa: E731
+
+    # --- world model: latent MSE per step
+    rows = []
+    for name, key in (("world_model", "mse_world_model"), ("copy_last", "mse_copy_last")):
+        per_step = res[key].reshape(-1, h)
+        for k in range(h):
+            rows.append({"method": name, "metric": "latent_mse", "step": k + 1, "value": float(per_step[:, k].mean()),
+                         "std": float(per_step[:, k].std()), "n": int(per_step.shape[0])})
+    wm = {r["step"]: r["value"] for r in rows if r["method"] == "world_model"}
+    cp = {r["step"]: r["value"] for r in rows if r["method"] == "copy_last"}
+    summary = {"latent_mse_world_model": {s: wm[s] for s in (1, 5, 10)},
+               "latent_mse_copy_last": {s: cp[s] for s in (1, 5, 10)},
+               "ratio_world_model_over_copy_last": {s: wm[s] / cp[s] for s in (1, 5, 10)},
+               "tokenizer_psnr_db_heldout": float(np.mean(psnrs)), "states": n_states, "candidates": c}
+    write_results("wm_quality", rows, summary, meta("wm_quality"), args.results,
+                  columns=["method", "metric", "step", "value", "std", "n"])
+    _plot(rows, f"{args.results}/wm_quality.png")
+    _video(res, args.videos, f"{args.results}/wm_rollouts.gif")
+
+    # --- value: against the true progress gain, on true frames
+    groups = np.repeat(np.arange(n_states), c)
+    s_real, gain = res["score_real"].ravel(), res["gain"].ravel()
+    vrows = [{"metric": "spearman", "value": spearman(s_real, gain), "n": int(s_real.size),
+              "what": "trajectory score (true frames) vs true progress gain, all chunks"},
+             {"metric": "pairwise_accuracy", "value": pairwise_ranking_accuracy(s_real, gain, groups),
+              "n": int(n_states), "what": "ordering of chunks from the same state (pairs with different gains)"}]
+    s_imag = res["score_imagined"].ravel()
+    vrows.append({"metric": "spearman_imagined", "value": spearman(s_imag, gain), "n": int(s_imag.size),
+                  "what": "trajectory score (decoded imagined frames) vs true progress gain"})
+    vrows.append({"metric": "pairwise_accuracy_imagined", "value": pairwise_ranking_accuracy(s_imag, gain, groups),
+                  "n": int(n_states), "what": "as pairwise_accuracy, scoring imagined frames (what steering sees)"})
+    write_results("value_quality", vrows, {r["metric"]: r["value"] for r in vrows}, meta("value_quality"),
+                  args.results)
+
+    # --- consistency: value on real vs imagined clips of the same chunks (paper: r = 0.66)
+    r, ci = pearson(s_real, s_imag)
+    crows = [{"metric": "pearson", "value": r, "ci95": list(ci), "n": int(s_real.size)},
+             {"metric": "spearman", "value": spearman(s_real, s_imag), "n": int(s_real.size)}]
+    write_results("wm_consistency", crows, {"pearson": r, "pearson_ci95": list(ci), "spearman": crows[1]["value"],
+                                            "paper_pearson": 0.66}, meta("wm_consistency"), args.results)
+    for rr in (summary, vrows, crows):
+        print(rr, flush=True)
+
+
+def _plot(rows, path):
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(5, 3.2))
+    for name in ("world_model", "copy_last"):
+        rs = [r for r in rows if r["method"] == name]
+        ax.errorbar([r["step"] for r in rs], [r["value"] for r in rs], yerr=[r["std"] for r in rs], label=name,
+                    capsize=2, marker="o", ms=3)
+    ax.set_xlabel("rollout step")
+    ax.set_ylabel("latent MSE")
+    ax.legend()
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+
+
+def _video(res, n, path):
+    import numpy as np
+
+    from dreamsteer_jax.eval.video import label, upscale, write_video
+
+    frames = []
+    for t in range(res["real"].shape[2]):
+        tiles = [np.concatenate([label(upscale(res["real"][0, c, t], 2), "true"),
+                                 label(upscale(res["imagined"][0, c, t], 2), "imagined")], axis=0) for c in range(n)]
+        frames.append(np.concatenate(tiles, axis=1))
+    write_video(path, np.stack(frames), fps=4)
+
+
+if __name__ == "__main__":
+    main(tyro.cli(Args))
