@@ -4,7 +4,8 @@ Sizes follow MuJoCo's half-size convention, in metres, for an object resting upr
   box       [hx, hy, hz]      half extents
   sphere    [r]
   capsule   [r, half_length]  lying on the table, axis along the object's x
-  cylinder  [r, half_height]  upright; collides as an octagonal prism of two boxes, drawn as a cylinder
+  cylinder  [r, half_height]  upright; collides as the inscribed octagonal prism (a union of four
+                              boxes), drawn as a cylinder
   disk      [r, half_height]  a flat cylinder (same realisation), e.g. a roll of tape
 
 Every object must fit the gripper: its narrowest horizontal width at most ``MAX_GRASP_WIDTH``.
@@ -30,7 +31,7 @@ SPLITS = ("policy_train", "world_train", "heldout_ood", "instruction_following")
 MAX_GRASP_WIDTH = 0.07  # m; the fingers open to 0.08, leave room to approach
 MIN_GRASP_WIDTH = 0.015
 MAX_FOOTPRINT = 0.20  # m; longest horizontal extent that still fits the receptacles
-OCTAGON_FLAT = math.cos(math.pi / 8)  # flat-to-flat width / diameter of the octagonal prism
+OCTAGON_FLAT = math.cos(math.pi / 8)  # apothem / radius of the inscribed octagon
 
 _BUNDLED = pathlib.Path(__file__).parent / "assets" / "objects.json"
 
@@ -74,10 +75,9 @@ class ObjectSpec:
 
     @property
     def grasp_half_widths(self) -> tuple[float, float]:
-        """Half widths of what the fingers close on, across the object's local x and y."""
+        """Half widths of what the fingers close on, across the object's local x and y (for a
+        cylinder the octagon's vertex radius: the widest it can be at any yaw)."""
         hx, hy, _ = self.half_extents
-        if self.shape in ("cylinder", "disk"):
-            return (hx * OCTAGON_FLAT, hy * OCTAGON_FLAT)
         return (hx, hy)
 
     def geometry_key(self) -> tuple:
@@ -100,11 +100,11 @@ class ReceptacleSpec:
     segments: int = 8  # bowl only: wall segments around the rim
 
     @property
-    def outer_radius(self) -> float:
-        """Radius of a circle containing the whole receptacle (for layout)."""
+    def footprint(self) -> tuple[float, float]:
+        """Half sizes of the rectangle (in the receptacle frame) covering it, for layout."""
         if self.kind == "box":
-            return math.hypot(self.size[0] + self.wall, self.size[1] + self.wall)
-        return self.size[1] + self.wall
+            return (self.size[0] + self.wall, self.size[1] + self.wall)
+        return (self.size[1] + self.wall, self.size[1] + self.wall)
 
     @property
     def inner_half(self) -> tuple[float, float]:
@@ -379,8 +379,8 @@ def _sample_size(shape: str, spec: ProceduralSpec, rng: np.random.Generator) -> 
     if shape == "capsule":
         return (w / 2, max(length - w, 0.01) / 2)
     if shape == "disk":
-        return (w / 2 / OCTAGON_FLAT, min(h, 0.3 * w) / 2)
-    return (w / 2 / OCTAGON_FLAT, h / 2)  # cylinder
+        return (w / 2, min(h, 0.3 * w) / 2)
+    return (w / 2, h / 2)  # cylinder
 
 
 _PROCEDURAL_NAMES = {"box": "block", "sphere": "ball", "capsule": "bar", "cylinder": "cylinder", "disk": "disk"}

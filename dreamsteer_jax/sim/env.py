@@ -54,16 +54,16 @@ class EnvConfig:
     ik_iters: int = 8
     ik_damping: float = 0.03
     ramp_fraction: float = 0.6  # actuator targets reach the new joint targets after this fraction
-    workspace_low: tuple[float, float, float] = (0.2, -0.45, 0.008)
+    workspace_low: tuple[float, float, float] = (0.28, -0.45, 0.008)
     workspace_high: tuple[float, float, float] = (0.8, 0.45, 0.55)
     init_joint_noise: float = 0.05  # rad, uniform around home
-    object_low: tuple[float, float] = (0.28, -0.3)  # (x, y) region objects are placed in
+    object_low: tuple[float, float] = (0.32, -0.3)  # (x, y) region objects are placed in
     object_high: tuple[float, float] = (0.68, 0.3)
     receptacle_x: tuple[float, float] = (0.42, 0.62)
     receptacle_abs_y: tuple[float, float] = (0.2, 0.3)  # one receptacle each side of y = 0
     box_yaw: float = 0.4  # rad, box receptacle yaw drawn in [-box_yaw, box_yaw]
     layout_gap: float = 0.01  # clearance between bounding circles
-    layout_tries: int = 64
+    layout_tries: int = 96
 
     def __post_init__(self):
         if not isinstance(self.render, rnd.RenderConfig):
@@ -161,6 +161,17 @@ def check_action(action) -> np.ndarray:
     return arr.astype(np.float32)
 
 
+def rectangles_clear(c1, h1, a1, c2, h2, a2, gap) -> Bool[Array, ""]:
+    """Whether two oriented rectangles (centre [2], half sizes [2], yaw) are at least ``gap``
+    apart along one of their four axes (separating axis test)."""
+    axes = jnp.array([[jnp.cos(a1), jnp.sin(a1)], [-jnp.sin(a1), jnp.cos(a1)],
+                      [jnp.cos(a2), jnp.sin(a2)], [-jnp.sin(a2), jnp.cos(a2)]])
+    ax1, ax2 = axes[:2], axes[2:]
+    r1 = jnp.abs(axes @ ax1.T) @ h1
+    r2 = jnp.abs(axes @ ax2.T) @ h2
+    return jnp.any(jnp.abs(axes @ (c2 - c1)) >= r1 + r2 + gap)
+
+
 def _yaw_quat(yaw: Array) -> Array:
     return jnp.stack([jnp.cos(yaw / 2), jnp.zeros_like(yaw), jnp.zeros_like(yaw), jnp.sin(yaw / 2)], -1)
 
@@ -186,7 +197,6 @@ class Env:
         self._scenes = self._scene_tables(task)
         g = float(np.linalg.norm(mj_model.opt.gravity))
         self._park_force = np.asarray(mj_model.body_subtreemass[info.obj_body] * g, np.float32)
-        self._layout_radius = np.hypot(info.slot_half_extents[:, 0], info.slot_half_extents[:, 1])
 
     # ------------------------------------------------------------------ static helpers
 
@@ -244,44 +254,51 @@ class Env:
         return target.astype(jnp.int32), tslot.astype(jnp.int32), rec.astype(jnp.int32), slot_object
 
     def _layout(self, rng, active):
-        """Receptacle (x, y, yaw) and object (x, y) positions by rejection sampling on circles."""
+        """Receptacle (x, y, yaw) and object (x, y, yaw) poses: each active slot in turn takes the
+        first of ``layout_tries`` random poses whose footprint (an oriented rectangle) clears the
+        receptacles and the objects already placed; ``ok`` is False if a slot found none."""
         cfg = self.cfg
         k_side, k_rx, k_ry, k_yaw, k_obj = jax.random.split(rng, 5)
         nr = self.num_receptacles
         side = jnp.where(jax.random.bernoulli(k_side), 1.0, -1.0) * jnp.where(jnp.arange(nr) % 2 == 0, 1.0, -1.0)
         rx = jax.random.uniform(k_rx, (nr,), minval=cfg.receptacle_x[0], maxval=cfg.receptacle_x[1])
         ry = side * jax.random.uniform(k_ry, (nr,), minval=cfg.receptacle_abs_y[0], maxval=cfg.receptacle_abs_y[1])
-        kind = jnp.asarray(self.info.rec_kind)
-        yaw_range = jnp.where(kind == 0, cfg.box_yaw, math.pi)
+        yaw_range = jnp.where(jnp.asarray(self.info.rec_kind) == 0, cfg.box_yaw, math.pi)
         rec_yaw = jax.random.uniform(k_yaw, (nr,), minval=-1.0, maxval=1.0) * yaw_range
         rec_xy = jnp.stack([rx, ry], -1)
-        rec_r = jnp.asarray(self.info.rec_radius)
-        radius = jnp.asarray(self._layout_radius)
+        rec_half = jnp.asarray(self.info.rec_footprint)
+        half = jnp.asarray(self.info.slot_half_extents[:, :2])
         lo, hi = jnp.asarray(cfg.object_low), jnp.asarray(cfg.object_high)
 
-        def place(k, carry):
-            xy, placed = carry
-            cand = jax.random.uniform(jax.random.fold_in(k_obj, k), (cfg.layout_tries, 2), minval=lo, maxval=hi)
-            d_obj = jnp.linalg.norm(cand[:, None] - xy[None], axis=-1)  # [M, S]
-            ok_obj = jnp.all(~placed[None] | (d_obj >= radius[k] + radius[None] + cfg.layout_gap), axis=-1)
-            d_rec = jnp.linalg.norm(cand[:, None] - rec_xy[None], axis=-1)
-            ok_rec = jnp.all(d_rec >= radius[k] + rec_r[None] + cfg.layout_gap, axis=-1)
-            pick = cand[jnp.argmax(ok_obj & ok_rec)]
-            return xy.at[k].set(jnp.where(active[k], pick, xy[k])), placed.at[k].set(active[k])
+        order = jnp.asarray(np.argsort(-np.prod(self.info.slot_half_extents[:, :2], axis=1)))  # big first
 
-        init = (jnp.asarray(self.info.park_pos[:, :2]), jnp.zeros((self.num_slots,), bool))
-        obj_xy, _ = jax.lax.fori_loop(0, self.num_slots, place, init)
-        return rec_xy, rec_yaw, obj_xy
+        def place(j, carry):
+            xy, yaw, placed, ok = carry
+            k = order[j]
+            kp, ky = jax.random.split(jax.random.fold_in(k_obj, k))
+            cand = jax.random.uniform(kp, (cfg.layout_tries, 2), minval=lo, maxval=hi)
+            cyaw = jax.random.uniform(ky, (cfg.layout_tries,), minval=-math.pi, maxval=math.pi)
+            clear = lambda c, a, xy2, h2, a2: rectangles_clear(c, half[k], a, xy2, h2, a2, cfg.layout_gap)  # noqa: E731
+            vs_obj = jax.vmap(lambda c, a: jnp.all(~placed | jax.vmap(clear, (None, None, 0, 0, 0))(c, a, xy, half, yaw)))
+            vs_rec = jax.vmap(lambda c, a: jnp.all(jax.vmap(clear, (None, None, 0, 0, 0))(c, a, rec_xy, rec_half, rec_yaw)))
+            good = vs_obj(cand, cyaw) & vs_rec(cand, cyaw)
+            i = jnp.argmax(good)
+            on = active[k]
+            return (xy.at[k].set(jnp.where(on, cand[i], xy[k])), yaw.at[k].set(jnp.where(on, cyaw[i], 0.0)),
+                    placed.at[k].set(on), ok & (good[i] | ~on))
+
+        init = (jnp.asarray(self.info.park_pos[:, :2]), jnp.zeros((self.num_slots,)), jnp.zeros((self.num_slots,), bool),
+                jnp.ones((), bool))
+        obj_xy, obj_yaw, _, ok = jax.lax.fori_loop(0, self.num_slots, place, init)
+        return rec_xy, rec_yaw, obj_xy, obj_yaw, ok
 
     def reset(self, rng: jax.Array) -> EnvState:
         """A new episode from ``rng`` (deterministic in it)."""
         info, m = self.info, self.mj_model
-        k_ep, k_layout, k_yaw, k_q, k_col, k_state = jax.random.split(rng, 6)
+        k_ep, k_layout, k_q, k_col, k_state = jax.random.split(rng, 5)
         target, tslot, rec, slot_object = self._sample_episode(k_ep)
         active = slot_object >= 0
-        rec_xy, rec_yaw, obj_xy = self._layout(k_layout, active)
-
-        yaw = jax.random.uniform(k_yaw, (self.num_slots,), minval=-math.pi, maxval=math.pi)
+        rec_xy, rec_yaw, obj_xy, yaw, _ = self._layout(k_layout, active)
         half = jnp.asarray(info.slot_half_extents)
         park = jnp.asarray(info.park_pos)
         obj_pos = jnp.where(active[:, None], jnp.concatenate([obj_xy, half[:, 2:3]], -1), park)
@@ -399,10 +416,9 @@ class Env:
         obj_pos = obj_q[:, :3]
         obj_rot = jax.vmap(kin.quat_to_mat)(obj_q[:, 3:])
         obj_vel = d.qvel[jnp.asarray(info.obj_dof)[:, None] + jnp.arange(3)]
-        half = jnp.asarray(info.slot_half_extents)
         k, r = state.target_slot, state.receptacle
         tpos, trot = obj_pos[k], obj_rot[k]
-        half_z = jnp.abs(trot[2]) @ half[k]  # world-vertical half extent of the target's box
+        half_z = tk.vertical_half_extent(jnp.asarray(info.slot_shape)[k], jnp.asarray(info.slot_size)[k], trot)
         bottom = tpos[2] - half_z
         grasp_z = jnp.maximum(jnp.maximum(tpos[2], tpos[2] + half_z - HAND_CLEARANCE), MIN_GRASP_HEIGHT)
         grasp_point = jnp.array([tpos[0], tpos[1], grasp_z])

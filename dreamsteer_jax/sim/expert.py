@@ -60,7 +60,9 @@ MAX_TURN = 0.2
 PRE_GRASP = 0.1  # height above the grasp point where the descent funnel opens
 CARRY_CLEARANCE = 0.05  # object bottom above the rim while carrying
 RELEASE_HEIGHT = 0.012  # object bottom above the table when opening
-AT_GRASP = 0.008
+AT_GRASP = 0.006  # xy
+AT_GRASP_Z = 0.004
+FUNNEL_SLACK = 0.003
 NEAR = 0.03  # ee within this of the grasp point: closing on the object, not on air
 YAW_OK = 0.08
 RETREAT_Z = 0.3
@@ -141,11 +143,12 @@ def expert_action(env: Env, state: EnvState, rng: jax.Array, noise: ExpertNoise 
 
     # --- open: approach through a funnel above the grasp point, close when there
     xy_err = jnp.linalg.norm(grasp[:2] - ee[:2])
-    funnel_z = grasp[2] + jnp.clip(6.0 * xy_err + 0.3 * yaw_err, 0.0, PRE_GRASP)
+    # Tracking leaves ~1-2 mm of xy error, so the funnel's bottom tolerates FUNNEL_SLACK of it.
+    funnel_z = grasp[2] + jnp.clip(5.0 * jnp.maximum(xy_err - FUNNEL_SLACK, 0.0) + 0.3 * yaw_err, 0.0, PRE_GRASP)
     up_first = (ee[2] < grasp[2] + 0.04) & (xy_err > 0.03)
     approach = jnp.where(up_first, jnp.array([ee[0], ee[1], grasp[2] + PRE_GRASP]),
                          jnp.array([grasp[0], grasp[1], funnel_z]))
-    at_grasp = (jnp.linalg.norm(ee - grasp) < AT_GRASP) & (yaw_err < YAW_OK)
+    at_grasp = (xy_err < AT_GRASP) & (jnp.abs(ee[2] - grasp[2]) < AT_GRASP_Z) & (yaw_err < YAW_OK)
     a_open = (_move(ee, approach), _turn_towards(rot, grasp_yaw), jnp.where(at_grasp, 1.0, 0.0))
 
     phase = jnp.where(holding, 0, jnp.where(p.inside, 1, jnp.where(closed_cmd, 2, 3)))

@@ -22,13 +22,14 @@ import xml.etree.ElementTree as ET
 import mujoco
 import numpy as np
 
-from dreamsteer_jax.sim.catalogue import ObjectSpec, ReceptacleSpec, VisualPart
+from dreamsteer_jax.sim.catalogue import SHAPES, ObjectSpec, ReceptacleSpec, VisualPart
 
 ASSETS = pathlib.Path(__file__).parent / "assets"
 PANDA_XML = ASSETS / "panda.xml"
 ARM_JOINTS = tuple(f"joint{i}" for i in range(1, 8))
 FINGER_JOINTS = ("finger_left", "finger_right")
 PAD_GEOMS = ("pad_left", "pad_right")
+SHAPE_CODES = SHAPES  # slot_shape indexes this tuple
 HOME_QPOS = np.array([0.0, -0.785398, 0.0, -2.356194, 0.0, 1.570796, 0.785398])
 FINGER_OPEN = 0.04  # m per finger
 PARK_ORIGIN = np.array([3.0, 0.0, 1.0])  # parked slots float here (behind the external cameras)
@@ -44,8 +45,15 @@ CAMERAS = {
 
 # Contact parameters per pair kind: sliding friction and the MuJoCo pair attributes used.
 PAIR_FRICTION = {"pad_object": 1.6, "pad_table": 0.3, "object_wall": 0.6, "object_object": 0.8}
+# Pad-object contacts are stiffer than MuJoCo's default: light fingers squeezing a light object
+# with ~10 N otherwise sink several millimetres into it (and spheres squirt out).
+GRASP_SOLREF = (0.01, 1.0)  # time constant = 2 x timestep, the stable minimum
+GRASP_SOLIMP = (0.95, 0.99, 0.001, 0.5, 2.0)
+# Free-joint damping (N s/m and N m s/rad alike): negligible for translation, but it stops balls
+# and lying capsules from rolling across the table for ever (no rolling friction in condim 3).
+OBJECT_DAMPING = 5e-4
 MAX_CONTACT_POINTS = 32  # per condim group; caps the constraint solver's size (MJX option)
-MAX_GEOM_PAIRS = 8  # per collision-function group, closest pairs first (MJX broad phase)
+MAX_GEOM_PAIRS = 16  # per collision-function group, closest pairs first (MJX broad phase)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -68,6 +76,8 @@ class SceneInfo:
     table_geom: int
     rec_mocap: np.ndarray  # int[R]
     ee_site: int
+    slot_shape: np.ndarray  # int[S]  index into SHAPE_CODES
+    slot_size: np.ndarray  # f32[S, 3]  MuJoCo half-sizes, zero padded
     slot_half_extents: np.ndarray  # f32[S, 3]
     slot_grasp_half: np.ndarray  # f32[S, 2]  half widths across local x / y
     slot_mass: np.ndarray  # f32[S]
@@ -75,7 +85,7 @@ class SceneInfo:
     rec_kind: np.ndarray  # int[R]  0 box, 1 bowl
     rec_inner_half: np.ndarray  # f32[R, 2]
     rec_height: np.ndarray  # f32[R]
-    rec_radius: np.ndarray  # f32[R]  layout radius
+    rec_footprint: np.ndarray  # f32[R, 2]  half sizes of the rectangle covering each receptacle
     num_pairs: int
 
 
@@ -114,19 +124,20 @@ def _add_part(body: ET.Element, part: VisualPart, rgba, name: str) -> None:
 
 def _add_object(world: ET.Element, k: int, spec: ObjectSpec, park: np.ndarray) -> None:
     body = ET.SubElement(world, "body", name=f"obj{k}", pos=_fmt(park))
-    ET.SubElement(body, "freejoint", name=f"obj{k}_joint")
+    ET.SubElement(body, "joint", name=f"obj{k}_joint", type="free", damping=_fmt(OBJECT_DAMPING))
     rgba = spec.rgba
     if spec.shape in ("box", "sphere"):
         _geom(body, name=f"obj{k}_col0", type=spec.shape, size=spec.size, rgba=rgba, group="0", mass=spec.mass)
     elif spec.shape == "capsule":  # lying along local x
         _geom(body, name=f"obj{k}_col0", type="capsule", size=spec.size, quat=_quat_zy(0.0, math.pi / 2),
               rgba=rgba, group="0", mass=spec.mass)
-    else:  # cylinder / disk: an octagonal prism of two boxes for contact, a cylinder to look at
+    else:  # cylinder / disk: drawn as a cylinder; collides as the inscribed octagonal prism, the
+        # union of four boxes whose corners are the octagon's vertices (MJX has no cylinder-box)
         r, hh = spec.size
-        half = r * math.cos(math.pi / 8)
-        for j, yaw in enumerate((0.0, math.pi / 4)):
-            _geom(body, name=f"obj{k}_col{j}", type="box", size=(half, half, hh), quat=_quat_zy(yaw, 0.0),
-                  rgba=rgba, group="3", mass=spec.mass / 2)
+        half = (r * math.cos(math.pi / 8), r * math.sin(math.pi / 8), hh)
+        for j in range(4):
+            _geom(body, name=f"obj{k}_col{j}", type="box", size=half, quat=_quat_zy(j * math.pi / 4, 0.0),
+                  rgba=rgba, group="3", mass=spec.mass / 4)
         _geom(body, name=f"obj{k}_vis", type="cylinder", size=spec.size, rgba=rgba, group="0", density="0")
     for j, part in enumerate(spec.parts):
         _add_part(body, part, rgba, f"obj{k}_part{j}")
@@ -179,8 +190,11 @@ def scene_xml(slots: tuple[ObjectSpec, ...], receptacles: tuple[ReceptacleSpec, 
     contact = ET.SubElement(root, "contact")
 
     def pair(g1: str, g2: str, kind: str, friction: float) -> None:
-        ET.SubElement(contact, "pair", name=f"{kind}:{g1}:{g2}", geom1=g1, geom2=g2, condim="3",
-                      friction=_fmt((friction, friction, 0.005, 0.0001, 0.0001)))
+        attrs = dict(name=f"{kind}:{g1}:{g2}", geom1=g1, geom2=g2, condim="3",
+                     friction=_fmt((friction, friction, 0.005, 0.0001, 0.0001)))
+        if kind == "pad_object":
+            attrs.update(solref=_fmt(GRASP_SOLREF), solimp=_fmt(GRASP_SOLIMP))
+        ET.SubElement(contact, "pair", attrs)
 
     obj_cols = [[g.get("name") for g in world.iter("geom") if (g.get("name") or "").startswith(f"obj{k}_col")]
                 for k in range(len(slots))]
@@ -214,11 +228,11 @@ def build_scene(slots: tuple[ObjectSpec, ...], receptacles: tuple[ReceptacleSpec
     name = lambda obj, n: mujoco.mj_name2id(m, obj, n)  # noqa: E731
     jnt = lambda n: m.jnt_qposadr[name(mujoco.mjtObj.mjOBJ_JOINT, n)]  # noqa: E731
     dof = lambda n: m.jnt_dofadr[name(mujoco.mjtObj.mjOBJ_JOINT, n)]  # noqa: E731
-    kmax = 2 + max(len(s.parts) for s in slots) + 1
+    kmax = 4 + max(len(s.parts) for s in slots)
     colour = []
     for k, spec in enumerate(slots):
-        ids = [name(mujoco.mjtObj.mjOBJ_GEOM, f"obj{k}_col0")] if spec.shape in ("box", "sphere", "capsule") else [
-            name(mujoco.mjtObj.mjOBJ_GEOM, n) for n in (f"obj{k}_col0", f"obj{k}_col1", f"obj{k}_vis")]
+        main = f"obj{k}_col0" if spec.shape in ("box", "sphere", "capsule") else f"obj{k}_vis"
+        ids = [name(mujoco.mjtObj.mjOBJ_GEOM, main)]
         ids += [name(mujoco.mjtObj.mjOBJ_GEOM, f"obj{k}_part{j}") for j, p in enumerate(spec.parts) if p.rgba is None]
         colour.append(ids + [-1] * (kmax - len(ids)))
     info = SceneInfo(
@@ -236,6 +250,8 @@ def build_scene(slots: tuple[ObjectSpec, ...], receptacles: tuple[ReceptacleSpec
         rec_mocap=np.array([m.body_mocapid[name(mujoco.mjtObj.mjOBJ_BODY, f"rec{k}")]
                             for k in range(len(receptacles))], np.int32),
         ee_site=int(name(mujoco.mjtObj.mjOBJ_SITE, "ee")),
+        slot_shape=np.array([SHAPE_CODES.index(s.shape) for s in slots], np.int32),
+        slot_size=np.array([tuple(s.size) + (0.0,) * (3 - len(s.size)) for s in slots], np.float32),
         slot_half_extents=np.array([s.half_extents for s in slots], np.float32),
         slot_grasp_half=np.array([s.grasp_half_widths for s in slots], np.float32),
         slot_mass=np.array([s.mass for s in slots], np.float32),
@@ -243,7 +259,7 @@ def build_scene(slots: tuple[ObjectSpec, ...], receptacles: tuple[ReceptacleSpec
         rec_kind=np.array([0 if r.kind == "box" else 1 for r in receptacles], np.int32),
         rec_inner_half=np.array([r.inner_half for r in receptacles], np.float32),
         rec_height=np.array([r.size[2] for r in receptacles], np.float32),
-        rec_radius=np.array([r.outer_radius for r in receptacles], np.float32),
+        rec_footprint=np.array([r.footprint for r in receptacles], np.float32),
         num_pairs=int(m.npair),
     )
     return m, info

@@ -198,6 +198,20 @@ REACH_SCALE = 0.4  # m, ee distance at which reach progress is 0
 TRANSPORT_SCALE = 0.5  # m, horizontal distance at which transport progress is 0
 
 
+def vertical_half_extent(shape: Array, size: Float[Array, "3"], rot: Float[Array, "3 3"]) -> Float[Array, ""]:
+    """Half of an object's world-vertical extent, exactly for each collision shape.
+
+    ``shape`` indexes ``catalogue.SHAPES`` (box, sphere, capsule along local x, cylinder, disk);
+    ``size`` is the MuJoCo half-size (zero padded); ``rot`` the object's rotation matrix.
+    """
+    up = rot[2]  # world z in the object frame
+    box = jnp.abs(up) @ size
+    sphere = size[0]
+    capsule = size[0] + jnp.abs(up[0]) * size[1]
+    cylinder = jnp.abs(up[2]) * size[1] + size[0] * jnp.sqrt(jnp.maximum(1.0 - up[2] ** 2, 0.0))
+    return jnp.select([shape == 0, shape == 1, shape == 2], [box, sphere, capsule], cylinder)
+
+
 def inside_receptacle(obj_pos: Float[Array, "3"], rec_pos: Float[Array, "3"], rec_yaw: Float[Array, ""],
                       kind: Array, inner_half: Float[Array, "2"], height: Float[Array, ""],
                       obj_bottom: Float[Array, ""]) -> Bool[Array, ""]:
