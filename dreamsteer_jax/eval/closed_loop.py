@@ -11,6 +11,7 @@ keeps running (its result is fixed) instead of branching per environment.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import time
 from typing import Any
 
@@ -94,6 +95,14 @@ def make_episode(env, system: SteerSystem, steer_cfg: SteerConfig, execute_steps
     return episode
 
 
+@functools.lru_cache(maxsize=8)
+def compiled_episodes(env, system: SteerSystem, steer_cfg: SteerConfig, execute_steps: int, record: bool):
+    """The jitted episode batch ``run(params, rngs[B], tokens_table, num_samples, methods[B])``,
+    cached so repeated runs (other K, other methods, other seeds) reuse one compile."""
+    episode = make_episode(env, system, steer_cfg, execute_steps, record)
+    return jax.jit(jax.vmap(episode, in_axes=(None, 0, None, None, 0)))
+
+
 def run_episodes(env, system: SteerSystem, params: SteerParams, steer_cfg: SteerConfig, execute_steps: int,
                  tokenizer: text_lib.Tokenizer, methods: Method | list[Method], num_episodes: int, seed: int = 0,
                  num_samples: int | None = None, batch: int = 256, record: bool = False,
@@ -115,8 +124,7 @@ def run_episodes(env, system: SteerSystem, params: SteerParams, steer_cfg: Steer
     else:
         per_episode = jax.tree.map(lambda x: jnp.broadcast_to(x, (num_episodes,)), methods)
     table = jnp.asarray(instruction_table(env, tokenizer))
-    episode = make_episode(env, system, steer_cfg, execute_steps, record)
-    run = jax.jit(jax.vmap(episode, in_axes=(None, 0, None, None, 0)))
+    run = compiled_episodes(env, system, steer_cfg, execute_steps, record)
     rng_index = np.arange(num_episodes) if rng_index is None else np.asarray(rng_index)
     if rng_index.shape != (num_episodes,):
         raise ValueError(f"rng_index: expected shape ({num_episodes},), got {rng_index.shape}")

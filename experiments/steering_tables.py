@@ -1,0 +1,175 @@
+"""The paper's steering tables in simulation, from closed-loop episodes on the GPU.
+
+    python experiments/steering_tables.py --checkpoints runs/sim_bundle --trials 100
+
+Writes (results.md shape; method names are the CLI's):
+  results/ood_objects.json            Table 2: policy, policy+steer, random (pi0 + primitives +
+                                      random), primitives+steer, full, oracle_world, oracle_all;
+                                      per held-out object (phone, mustard, eraser, tape), --trials each
+  results/instruction_following.json  Table 3: policy, full and the two oracles on the four
+                                      distractor scenes; metric: contact with / grasp attempt on the
+                                      named object (the paper's), success reported beside it
+  results/proposal_count.json         success vs K in --ks on one held-out object
+Every method of a table runs from the same initial scenes (paired rngs). Methods that differ only
+in traced flags share one compiled program; the oracles (true-simulator rollouts) need another.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+
+import tyro
+
+LEARNED = ("policy", "policy+steer", "random", "primitives+steer", "full")
+ORACLES = ("oracle_world", "oracle_all")
+
+
+@dataclasses.dataclass(frozen=True)
+class Args:
+    checkpoints: str | None = None
+    preset: str = "sim"
+    trials: int = 100  # per object (or scene) per method
+    oracle_trials: int | None = None  # default: trials
+    tables: tuple[str, ...] = ("ood_objects", "instruction_following", "proposal_count")
+    ks: tuple[int, ...] = (1, 3, 5, 7, 16, 32)
+    k_object: str = "mustard"
+    k_trials: int = 100
+    batch: int = 512
+    seed: int = 0
+    results: str = "results"
+
+
+def pick_episodes(env, seed: int, per_object: int, objects: list[str]):
+    """Episode-key indices whose reset picks each wanted target object ``per_object`` times."""
+    import jax
+    import numpy as np
+
+    n = max(64, 8 * per_object * len(env.object_names))
+    keys = jax.random.split(jax.random.key(seed), n)
+    rng_reset = jax.vmap(lambda k: jax.random.split(k)[0])(keys)  # as closed_loop.make_episode
+    targets = np.asarray(jax.jit(jax.vmap(lambda k: env.reset(k).target_object))(rng_reset))
+    out = {}
+    for name in objects:
+        idx = np.flatnonzero(targets == env.object_names.index(name))[:per_object]
+        if idx.size < per_object:
+            raise RuntimeError(f"only {idx.size} of {n} resets chose {name!r}; raise the pool size")
+        out[name] = idx
+    return out
+
+
+def run_table(env, system, params, cfg, tokenizer, methods, episodes_per_object, scorer, batch, seed, max_samples=5,
+              num_samples=5):
+    """Rows (method, object, trials, successes, contacts...) for ``methods`` sharing one compile."""
+    import numpy as np
+
+    from dreamsteer_jax.eval.closed_loop import run_episodes
+    from dreamsteer_jax.eval.metrics import rate_row
+    from dreamsteer_jax.steer.pipeline import SteerConfig, method
+
+    steer_cfg = SteerConfig(scorer=scorer, max_samples=max_samples)
+    plan = [(m, o, i) for m in methods for o, idx in episodes_per_object.items() for i in idx]
+    t0 = time.time()
+    res = run_episodes(env, system, params, steer_cfg, cfg.execute_steps, tokenizer, [method(m)[1] for m, _, _ in plan],
+                       len(plan), seed=seed, num_samples=num_samples, batch=batch,
+                       rng_index=np.array([i for _, _, i in plan]))
+    wall = time.time() - t0
+    rows = []
+    for m in methods:
+        for o in episodes_per_object:
+            sel = np.array([pm == m and po == o for pm, po, _ in plan])
+            s, c = res.success[sel], res.contact[sel]
+            rows.append({"method": m, "object": o, **rate_row(int(s.sum()), int(sel.sum())),
+                         "contacts": int(c.sum()), "contact_rate": float(c.mean()),
+                         "mean_final_progress": float(res.final_progress[sel].mean()),
+                         "policy_choice_rate": float((res.chosen_source[sel] < 100).mean())})
+    return rows, wall
+
+
+def average_rows(rows, key="successes"):
+    """Per-method pooled row over objects (the tables' "average" column)."""
+    from dreamsteer_jax.eval.metrics import rate_row
+
+    out = []
+    for m in dict.fromkeys(r["method"] for r in rows):
+        rs = [r for r in rows if r["method"] == m]
+        out.append({"method": m, "object": "average", **rate_row(sum(r[key] for r in rs), sum(r["trials"] for r in rs))})
+    return out
+
+
+def main(args: Args) -> None:
+    from dreamsteer_jax.bundle import load_bundle
+    from dreamsteer_jax.eval.metrics import rate_row
+    from dreamsteer_jax.eval.report import run_meta, write_results
+    from dreamsteer_jax.models import text as text_lib
+    from dreamsteer_jax.sim.env import make_env
+
+    cfg, system, params = load_bundle(args.checkpoints, args.preset)
+    tok = text_lib.Tokenizer.from_config(cfg.policy.text)
+    o_trials = args.oracle_trials or args.trials
+    cols = ["method", "object", "trials", "successes", "rate", "ci95", "contact_rate", "mean_final_progress",
+            "policy_choice_rate"]
+
+    def meta(name, t0):
+        return run_meta(name, args.preset, args.seed, time.time() - t0, config=dataclasses.asdict(args))
+
+    if "ood_objects" in args.tables:
+        t0 = time.time()
+        env = make_env("heldout_ood", cfg.env)
+        objs = [o for o in ("phone", "mustard", "whiteboard_eraser", "blue_tape") if o in env.object_names]
+        eps = pick_episodes(env, args.seed, args.trials, objs)
+        rows, w1 = run_table(env, system, params, cfg, tok, LEARNED, eps, "world_model", args.batch, args.seed)
+        eps_o = {o: i[:o_trials] for o, i in eps.items()}
+        orows, w2 = run_table(env, system, params, cfg, tok, ORACLES, eps_o, "oracle", args.batch, args.seed)
+        rows += orows
+        avg = average_rows(rows)
+        summary = {r["method"]: {"rate": r["rate"], "ci95": r["ci95"]} for r in avg}
+        summary.update(wall_learned_s=w1, wall_oracles_s=w2,
+                       paper={"policy": 0.2375, "policy+steer": 0.425, "random": 0.0, "primitives+steer": 0.0,
+                              "full": 0.6625})
+        write_results("ood_objects", rows + avg, summary, meta("ood_objects", t0), args.results, columns=cols)
+        print(summary, flush=True)
+
+    if "instruction_following" in args.tables:
+        t0 = time.time()
+        env = make_env("instruction_following", cfg.env)
+        targets = [o for o in ("sponge", "banana", "pencil_case", "apple") if o in env.object_names]
+        eps = pick_episodes(env, args.seed + 1, args.trials, targets)
+        rows, w1 = run_table(env, system, params, cfg, tok, ("policy", "full"), eps, "world_model", args.batch,
+                             args.seed + 1)
+        orows, w2 = run_table(env, system, params, cfg, tok, ORACLES, {o: i[:o_trials] for o, i in eps.items()},
+                              "oracle", args.batch, args.seed + 1)
+        rows += orows
+        for r in rows:  # the paper's metric is contact / grasp attempt on the named object
+            r.update({"contact_" + k: v for k, v in rate_row(r["contacts"], r["trials"]).items() if k in ("rate", "ci95")})
+        avg = average_rows(rows, key="contacts")
+        summary = {r["method"]: {"contact_rate": r["rate"], "ci95": r["ci95"]} for r in avg}
+        summary.update(wall_s=w1 + w2, paper={"policy": 0.3875, "full": 0.5625})
+        write_results("instruction_following", rows + avg, summary, meta("instruction_following", t0), args.results,
+                      columns=["method", "object", "trials", "contacts", "contact_rate", "contact_ci95", "successes",
+                               "rate", "ci95", "mean_final_progress"],
+                      notes="`average` rows pool contacts (the paper's metric) over the four scenes.")
+        print(summary, flush=True)
+
+    if "proposal_count" in args.tables:
+        t0 = time.time()
+        env = make_env("heldout_ood", cfg.env)
+        eps = pick_episodes(env, args.seed + 2, args.k_trials, [args.k_object])
+        from dreamsteer_jax.eval.closed_loop import run_episodes
+        from dreamsteer_jax.steer.pipeline import SteerConfig, method
+
+        kmax = max(args.ks)
+        rows = []
+        idx = eps[args.k_object]
+        for k in args.ks:  # one compile (max_samples = kmax); the live K is traced
+            res = run_episodes(env, system, params, SteerConfig(max_samples=kmax), cfg.execute_steps, tok,
+                               method("full")[1], len(idx), seed=args.seed + 2, num_samples=k, batch=args.batch,
+                               rng_index=idx)
+            rows.append({"method": "full", "object": args.k_object, "k": k, **rate_row(int(res.success.sum()), len(idx))})
+            print(rows[-1], flush=True)
+        write_results("proposal_count", rows, {str(r["k"]): r["rate"] for r in rows}, meta("proposal_count", t0),
+                      args.results, columns=["method", "object", "k", "trials", "successes", "rate", "ci95"])
+
+
+if __name__ == "__main__":
+    main(tyro.cli(Args))
