@@ -30,7 +30,7 @@ class Args:
     checkpoints: str | None = None
     preset: str = "sim"
     trials: int = 100  # per object (or scene) per method
-    oracle_trials: int | None = None  # default: trials
+    oracle_trials: int | None = None  # default: trials; 0 skips the oracle rows
     tables: tuple[str, ...] = ("ood_objects", "instruction_following", "proposal_count")
     ks: tuple[int, ...] = (1, 3, 5, 7, 16, 32)
     k_object: str = "mustard"
@@ -106,7 +106,7 @@ def main(args: Args) -> None:
 
     cfg, system, params = load_bundle(args.checkpoints, args.preset)
     tok = text_lib.Tokenizer.from_config(cfg.policy.text)
-    o_trials = args.oracle_trials or args.trials
+    o_trials = args.trials if args.oracle_trials is None else args.oracle_trials
     cols = ["method", "object", "trials", "successes", "rate", "ci95", "contact_rate", "mean_final_progress",
             "policy_choice_rate"]
 
@@ -119,9 +119,11 @@ def main(args: Args) -> None:
         objs = [o for o in ("phone", "mustard", "whiteboard_eraser", "blue_tape") if o in env.object_names]
         eps = pick_episodes(env, args.seed, args.trials, objs)
         rows, w1 = run_table(env, system, params, cfg, tok, LEARNED, eps, "world_model", args.batch, args.seed)
-        eps_o = {o: i[:o_trials] for o, i in eps.items()}
-        orows, w2 = run_table(env, system, params, cfg, tok, ORACLES, eps_o, "oracle", args.batch, args.seed)
-        rows += orows
+        w2 = 0.0
+        if o_trials:
+            eps_o = {o: i[:o_trials] for o, i in eps.items()}
+            orows, w2 = run_table(env, system, params, cfg, tok, ORACLES, eps_o, "oracle", args.batch, args.seed)
+            rows += orows
         avg = average_rows(rows)
         summary = {r["method"]: {"rate": r["rate"], "ci95": r["ci95"]} for r in avg}
         summary.update(wall_learned_s=w1, wall_oracles_s=w2,
@@ -137,9 +139,11 @@ def main(args: Args) -> None:
         eps = pick_episodes(env, args.seed + 1, args.trials, targets)
         rows, w1 = run_table(env, system, params, cfg, tok, ("policy", "full"), eps, "world_model", args.batch,
                              args.seed + 1)
-        orows, w2 = run_table(env, system, params, cfg, tok, ORACLES, {o: i[:o_trials] for o, i in eps.items()},
-                              "oracle", args.batch, args.seed + 1)
-        rows += orows
+        w2 = 0.0
+        if o_trials:
+            orows, w2 = run_table(env, system, params, cfg, tok, ORACLES, {o: i[:o_trials] for o, i in eps.items()},
+                                  "oracle", args.batch, args.seed + 1)
+            rows += orows
         for r in rows:  # the paper's metric is contact / grasp attempt on the named object
             r.update({"contact_" + k: v for k, v in rate_row(r["contacts"], r["trials"]).items() if k in ("rate", "ci95")})
         avg = average_rows(rows, key="contacts")
