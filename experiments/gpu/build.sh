@@ -13,4 +13,5 @@ rm -rf /tmp/sim_data
 stage ${T_PROBE:-80} python3 experiments/imagination_quality.py --checkpoints /tmp/sim_bundle --states ${PROBE_STATES:-128} --results $R
 stage ${T_TABLE:-150} python3 experiments/steering_tables.py --checkpoints /tmp/sim_bundle --tables ood_objects \
   --trials ${TRIALS:-50} --oracle-trials ${ORACLE_TRIALS:-25} --results $R
+stage ${T_SIM:-40} python3 benchmarks/sim_throughput.py --batches ${SIM_BATCHES:-1024} --steps 10 --repeats 2 --results $R
 ls -la "$OUT"
