@@ -344,19 +344,19 @@ class Env:
     # ------------------------------------------------------------------ step
 
     def _pads_touch(self, data: mjx.Data, slot: Array) -> Bool[Array, "2"]:
-        """Whether each finger pad has a penetrating contact with a collision geom of ``slot``."""
+        """Whether each finger pad touches a collision geom of ``slot`` (tasks.contact_with_target)."""
         con = data._impl.contact
-        geoms = jnp.asarray(self.info.obj_geoms)[slot]  # [K], -1 padded
-        is_obj1 = jnp.any(con.geom1[:, None] == geoms[None], -1)
-        is_obj2 = jnp.any(con.geom2[:, None] == geoms[None], -1)
-        pads = jnp.asarray(self.info.pad_geoms)
-        hit = ((con.geom1[:, None] == pads[None]) & is_obj2[:, None]) | ((con.geom2[:, None] == pads[None]) & is_obj1[:, None])
-        return jnp.any(hit & (con.dist[:, None] <= 0.0), axis=0)
+        return tk.contact_with_target(con.geom1, con.geom2, con.dist, jnp.asarray(self.info.pad_geoms),
+                                      jnp.asarray(self.info.obj_geoms)[slot])
 
     def step_joint_targets(self, state: EnvState, target: Float[Array, "8"]) -> EnvState:
-        """Advance one control step towards joint targets (7 arm joints, rad; gripper in [0, 1])."""
+        """Advance one control step towards joint targets (7 arm joints, rad; gripper in [0, 1]).
+
+        Targets are clipped to the joint limits and [0, 1]; a non-finite entry keeps the previous
+        target."""
         chex.assert_shape(target, (JOINT_DIM,))
-        target = jnp.nan_to_num(target.astype(jnp.float32))
+        target = target.astype(jnp.float32)
+        target = jnp.where(jnp.isfinite(target), target, state.joint_target)  # non-finite: hold the last target
         q_t = jnp.clip(target[:7], kin.Q_LOW, kin.Q_HIGH)
         grip = jnp.clip(target[7], 0.0, 1.0)
         finger = FINGER_OPEN * (1.0 - grip)
@@ -375,19 +375,27 @@ class Env:
                             contact=state.contact | touched)
         return new.replace(success=state.success | self._quantities(new)["success_now"])
 
-    def cartesian_target(self, state: EnvState, action: Float[Array, "7"]) -> Float[Array, "8"]:
-        """Joint targets (IK) that realise a Cartesian delta action from the measured joints."""
+    def executed_action(self, action: Float[Array, "7"]) -> Float[Array, "7"]:
+        """The action as ``step`` executes it: non-finite entries zeroed, translation clipped per axis
+        to ``max_translation``, rotation-vector norm capped at ``max_rotation``, gripper in [0, 1]."""
         chex.assert_shape(action, (ACTION_DIM,))
         cfg = self.cfg
-        a = jnp.nan_to_num(action.astype(jnp.float32))
+        a = jnp.nan_to_num(action.astype(jnp.float32), nan=0.0, posinf=0.0, neginf=0.0)
         dp = jnp.clip(a[:3], -cfg.max_translation, cfg.max_translation)
         drot = a[3:6] * jnp.minimum(1.0, cfg.max_rotation / jnp.maximum(jnp.linalg.norm(a[3:6]), 1e-9))
+        return jnp.concatenate([dp, drot, jnp.clip(a[6:7], 0.0, 1.0)])
+
+    def cartesian_target(self, state: EnvState, action: Float[Array, "7"]) -> Float[Array, "8"]:
+        """Joint targets (IK) that realise a Cartesian delta action from the measured joints."""
+        cfg = self.cfg
+        a = self.executed_action(action)
+        dp, drot = a[:3], a[3:6]
         q = state.data.qpos[self.info.arm_qpos]
         pos, rot = kin.fk(q)
         target_pos = jnp.clip(pos + dp, jnp.asarray(cfg.workspace_low), jnp.asarray(cfg.workspace_high))
         target_rot = kin.rotvec_to_mat(drot) @ rot
         q_new = kin.ik(q, target_pos, target_rot, iters=cfg.ik_iters, damping=cfg.ik_damping)
-        return jnp.concatenate([q_new, jnp.clip(a[6:7], 0.0, 1.0)])
+        return jnp.concatenate([q_new, a[6:7]])
 
     def step(self, state: EnvState, action: Float[Array, "7"]) -> EnvState:
         """Advance one control step with a Cartesian delta action (see module doc)."""

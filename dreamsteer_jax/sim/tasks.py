@@ -12,7 +12,8 @@ Registry (``task_names()``):
   instruction_following[/<target>]  the paper's 4 scenes, a target and 3 distractors
   object/<name>                     any catalogue object alone (e.g. one a user added)
 
-Predicates (pure JAX, single instance): ``inside_receptacle``, ``success``, ``progress``.
+Predicates (pure JAX, single instance): ``contact_with_target``, ``inside_receptacle``, ``success``,
+``progress``; ``vertical_half_extent`` for an object's lowest point.
 """
 
 from __future__ import annotations
@@ -223,6 +224,18 @@ def inside_receptacle(obj_pos: Float[Array, "3"], rec_pos: Float[Array, "3"], re
     in_box = jnp.all(jnp.abs(local) < inner_half - INSIDE_MARGIN)
     in_bowl = jnp.linalg.norm(d) < inner_half[0] - INSIDE_MARGIN
     return jnp.where(kind == 0, in_box, in_bowl) & (obj_bottom < height)
+
+
+def contact_with_target(geom1: Array, geom2: Array, dist: Float[Array, "N"], pads: Array, target_geoms: Array
+                        ) -> Bool[Array, "2"]:
+    """Whether each finger pad has a touching contact (``dist <= 0``) with one of the target's
+    collision geoms. ``geom1/geom2/dist`` are MJX's contact arrays [N]; ``target_geoms`` [K] is
+    -1 padded (never matches). The env latches the OR of both pads over an episode: the paper's
+    instruction-following metric ("contacts or tries to grasp the named object")."""
+    on1 = jnp.any(geom1[:, None] == target_geoms[None], -1)
+    on2 = jnp.any(geom2[:, None] == target_geoms[None], -1)
+    hit = ((geom1[:, None] == pads[None]) & on2[:, None]) | ((geom2[:, None] == pads[None]) & on1[:, None])
+    return jnp.any(hit & (dist[:, None] <= 0.0), axis=0)
 
 
 def success(inside: Bool[Array, ""], touching: Bool[Array, ""], obj_speed: Float[Array, ""]) -> Bool[Array, ""]:
