@@ -91,7 +91,10 @@ def load_model(model_template: M, path: str) -> M:
     if not os.path.isdir(path):
         raise FileNotFoundError(f"load_model: no checkpoint directory at {path!r}")
     state = nnx.state(model_template, _PARAM_FILTER)
-    target = jax.tree.map(ocp.utils.to_shape_dtype_struct, nnx.to_pure_dict(state))
+    # An explicit local sharding: a checkpoint written on a GPU then restores on a CPU-only machine
+    # (orbax otherwise looks for the saving device and fails with a topology mismatch).
+    local = jax.sharding.SingleDeviceSharding(jax.local_devices()[0])
+    target = jax.tree.map(lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=local), nnx.to_pure_dict(state))
     with ocp.StandardCheckpointer() as ckptr:
         try:
             restored = ckptr.restore(path, target)
