@@ -19,13 +19,15 @@ Kind = Literal["expert", "noisy_expert", "play", "primitives"]
 Method = Literal["policy", "policy+steer", "full", "random", "primitives+steer", "oracle_world", "oracle_all"]
 
 
-def demo(preset: Preset = "tiny", episodes: int = 2, out: str = "demo_out", seed: int = 0,
-         checkpoints: Optional[str] = None) -> None:
-    """The main job: steered vs unsteered episodes (or the scripted expert when no checkpoints
-    are bundled for the preset); prints a table and writes a video under ``out``."""
+def demo(preset: Preset = "sim", episodes: int = 1, out: str = "demo_out", seed: int = 0,
+         checkpoints: Optional[str] = None, task: str = "heldout_ood", max_steps: Optional[int] = 60) -> None:
+    """The main job: paired steered vs unsteered episodes with the bundled checkpoints (or the
+    scripted expert when none are bundled for the preset); prints a table and writes a video of
+    the real view beside the candidates' imagined futures under ``out``."""
     from dreamsteer_jax.eval.demo import run_demo
 
-    run_demo(preset=preset, episodes=episodes, out=out, seed=seed, checkpoints=checkpoints)
+    run_demo(preset=preset, episodes=episodes, out=out, seed=seed, checkpoints=checkpoints, task=task,
+             max_steps=max_steps)
 
 
 def expert(task: str = "policy_train", episodes: int = 64, seed: int = 0, preset: Preset = "tiny",

@@ -9,6 +9,7 @@ one framed. Without a bundle: scripted-expert episodes in the scene and ``expert
 
 from __future__ import annotations
 
+import dataclasses
 import time
 from pathlib import Path
 
@@ -20,13 +21,14 @@ from dreamsteer_jax.eval.report import markdown_table
 from dreamsteer_jax.eval.video import grid, label, tile_views, upscale, write_video
 
 
-def run_demo(preset: str = "sim", episodes: int = 2, out: str = "demo_out", seed: int = 0,
-             checkpoints: str | None = None, task: str = "heldout_ood") -> dict:
+def run_demo(preset: str = "sim", episodes: int = 1, out: str = "demo_out", seed: int = 0,
+             checkpoints: str | None = None, task: str = "heldout_ood", max_steps: int | None = 60) -> dict:
+    """``max_steps`` caps the control steps per episode (CPU time); ``None`` keeps the preset's."""
     from dreamsteer_jax.bundle import has_bundle
 
     Path(out).mkdir(parents=True, exist_ok=True)
     if has_bundle(checkpoints, preset):
-        return steering_demo(preset, episodes, out, seed, checkpoints, task)
+        return steering_demo(preset, episodes, out, seed, checkpoints, task, max_steps)
     print(f"no checkpoint bundle for preset {preset!r} ({checkpoints or 'bundled'}): running the scripted expert")
     return expert_demo(preset, episodes, out, seed, task)
 
@@ -64,7 +66,8 @@ def expert_demo(preset: str, episodes: int, out: str, seed: int, task: str) -> d
     return {"rows": rows, "video": str(path)}
 
 
-def steering_demo(preset: str, episodes: int, out: str, seed: int, checkpoints: str | None, task: str) -> dict:
+def steering_demo(preset: str, episodes: int, out: str, seed: int, checkpoints: str | None, task: str,
+                  max_steps: int | None = None) -> dict:
     from dreamsteer_jax.bundle import load_bundle
     from dreamsteer_jax.eval.closed_loop import run_episodes
     from dreamsteer_jax.eval.metrics import rate_row
@@ -73,7 +76,8 @@ def steering_demo(preset: str, episodes: int, out: str, seed: int, checkpoints: 
     from dreamsteer_jax.steer.pipeline import SteerConfig, method
 
     cfg, system, params = load_bundle(checkpoints, preset)
-    env = make_env(task, cfg.env)
+    env_cfg = cfg.env if max_steps is None else dataclasses.replace(cfg.env, episode_length=max_steps)
+    env = make_env(task, env_cfg)
     tok = text_lib.Tokenizer.from_config(cfg.policy.text)
     names = ["policy", "full"]
     t0 = time.time()

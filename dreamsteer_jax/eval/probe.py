@@ -23,7 +23,8 @@ import jax.numpy as jnp
 import numpy as np
 
 from dreamsteer_jax.steer.candidates import build_candidates, gripper_command_of
-from dreamsteer_jax.steer.pipeline import SteerConfig, SteerParams, SteerSystem, decode_view, imagine_latents, true_rollouts
+from dreamsteer_jax.steer.pipeline import (SteerConfig, SteerParams, SteerSystem, to_uint8, decode_view, imagine_latents,
+                                          true_rollouts)
 
 
 def make_probe(env, system: SteerSystem, cfg: SteerConfig):
@@ -36,19 +37,22 @@ def make_probe(env, system: SteerSystem, cfg: SteerConfig):
         encode = lambda im: system.vision.encode(params.vision, im)  # noqa: E731
         z_true = jax.vmap(jax.vmap(encode))(images)
         z0 = encode(obs.images)
-        z_hat = imagine_latents(system, params, obs, cands.actions)
+        z_hat = imagine_latents(system, params, obs, z0, cands.actions)
         w = obs.view_mask.astype(jnp.float32)[None, None, :, None, None]
         denom = jnp.sum(w) * z0.shape[-2] * z0.shape[-1]
         mse = lambda a: jnp.sum(((a - z_true) ** 2) * w, axis=(2, 3, 4)) / denom  # noqa: E731
         v = cfg.score_view
         real = images[:, :, v]
         imagined = decode_view(system, params, z_hat, v)
-        current = jnp.broadcast_to(obs.images[v], (real.shape[0], 1, *real.shape[2:]))
+        clip = lambda first, rest: jnp.concatenate(  # noqa: E731
+            [jnp.broadcast_to(first, (rest.shape[0], 1, *rest.shape[2:])), rest], 1)
+        current_imagined = (to_uint8(system.vision.decode(params.vision, z0)[v]) if cfg.reconstruct_current
+                            else obs.images[v])  # as steer.pipeline scores it
         score = jax.vmap(system.value.trajectory_score, in_axes=(None, 0, None))
         return dict(
             mse_world_model=mse(z_hat), mse_copy_last=mse(jnp.broadcast_to(z0, z_true.shape)),
-            score_real=score(params.value, jnp.concatenate([current, real], 1), tokens),
-            score_imagined=score(params.value, jnp.concatenate([current, imagined], 1), tokens),
+            score_real=score(params.value, clip(obs.images[v], real), tokens),
+            score_imagined=score(params.value, clip(current_imagined, imagined), tokens),
             gain=progress[:, -1] - env.privileged(state).progress, real=real, imagined=imagined,
             source=cands.source,
         )

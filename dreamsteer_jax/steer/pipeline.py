@@ -50,6 +50,10 @@ class SteerConfig:
     score_view: int = 0  # the left external view, as the paper
     return_imagined: bool = False
     open_width: float = 0.08  # fully open finger gap (m), for the primitives' held gripper command
+    # The critic compares consecutive frames. With the paper's o_hat[t] = o_t, the first pair is
+    # (real frame, decoded frame) and the decoder's blur enters every candidate's score; passing
+    # o_t through the same encode -> decode puts all H+1 scored frames in one domain.
+    reconstruct_current: bool = True
 
     def __post_init__(self):
         if self.max_samples < 1:
@@ -135,14 +139,14 @@ class SteerSystem:
     env: Any = None
 
 
-def _to_uint8(x: Float[Array, "..."]) -> UInt8[Array, "..."]:
+def to_uint8(x: Float[Array, "..."]) -> UInt8[Array, "..."]:
     return jnp.clip(jnp.round(x * 255.0), 0, 255).astype(jnp.uint8)
 
 
-def imagine_latents(system: SteerSystem, params: SteerParams, obs: Observation,
+def imagine_latents(system: SteerSystem, params: SteerParams, obs: Observation, z0: Float[Array, "V P Dx"],
                     actions: Float[Array, "C H 7"]) -> Float[Array, "C H V P Dx"]:
-    """World-model rollouts of every candidate from one shared context frame (the observation)."""
-    z0 = system.vision.encode(params.vision, obs.images)  # [V, P, Dx]
+    """World-model rollouts of every candidate from one shared context frame: the observation,
+    whose encoding ``z0`` the caller computes (and may reuse)."""
     context_controls = {
         "actions": jnp.zeros((0, actions.shape[-1]), actions.dtype),
         "ee_pos": obs.ee_pos[None],
@@ -156,13 +160,7 @@ def decode_view(system: SteerSystem, params: SteerParams, z: Float[Array, "C H V
                 ) -> UInt8[Array, "C H h w 3"]:
     """Decoded frames of one view. The decoder contract is per frame [V, P, Dx]; one view is kept."""
     decoded = jax.vmap(jax.vmap(lambda zt: system.vision.decode(params.vision, zt)[view]))(z)
-    return _to_uint8(decoded)
-
-
-def imagine(system: SteerSystem, params: SteerParams, obs: Observation, actions: Float[Array, "C H 7"],
-            score_view: int) -> UInt8[Array, "C H h w 3"]:
-    """Decoded imagined frames of the scored view for every candidate."""
-    return decode_view(system, params, imagine_latents(system, params, obs, actions), score_view)
+    return to_uint8(decoded)
 
 
 def true_rollouts(env, env_state, actions: Float[Array, "C H 7"]):
@@ -188,16 +186,19 @@ def score_candidates(system: SteerSystem, cfg: SteerConfig, params: SteerParams,
     c = cands.actions.shape[0]
     if cfg.scorer == "none":
         return jnp.zeros((c,), jnp.float32), None
+    current = obs.images[cfg.score_view]
     if cfg.scorer == "world_model":
-        frames = imagine(system, params, obs, cands.actions, cfg.score_view)
+        z0 = system.vision.encode(params.vision, obs.images)  # [V, P, Dx]
+        frames = decode_view(system, params, imagine_latents(system, params, obs, z0, cands.actions), cfg.score_view)
+        if cfg.reconstruct_current:
+            current = to_uint8(system.vision.decode(params.vision, z0)[cfg.score_view])
     else:
         if env_state is None or system.env is None:
             raise ValueError("scorer 'oracle' rolls candidates out in the true simulator: it needs system.env "
                              "and env_state")
         frames, progress = true_rollouts(system.env, env_state, cands.actions)
         frames = frames[:, :, cfg.score_view]
-    current = jnp.broadcast_to(obs.images[cfg.score_view], (c, 1, *frames.shape[2:]))
-    clips = jnp.concatenate([current, frames], axis=1)  # [C, H+1, h, w, 3]; o_hat[t] = o_t
+    clips = jnp.concatenate([jnp.broadcast_to(current, (c, 1, *frames.shape[2:])), frames], axis=1)  # [C, H+1, h, w, 3]
     scores = jax.vmap(system.value.trajectory_score, in_axes=(None, 0, None))(params.value, clips, tokens)
     if cfg.scorer == "oracle":
         gain = progress[:, -1] - system.env.privileged(env_state).progress
