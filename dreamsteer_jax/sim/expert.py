@@ -66,6 +66,7 @@ FUNNEL_SLACK = 0.003
 NEAR = 0.03  # ee within this of the grasp point: closing on the object, not on air
 YAW_OK = 0.08
 RETREAT_Z = 0.3
+NOISE_FADE = 0.15  # m; action noise fades (quadratically) within this distance of the grasp point
 
 
 def _wrap(a, period):
@@ -90,7 +91,8 @@ def _move(ee, target):
 def _offsets(state: EnvState, noise: ExpertNoise):
     """Per-episode waypoint offsets: grasp xyz, carry height, release xy."""
     z = jax.random.truncated_normal(jax.random.fold_in(state.rng, 7), -2.0, 2.0, (6,)) * noise.waypoint_std
-    grasp = jnp.array([z[0], z[1], jnp.maximum(z[2], -0.003)])
+    # Grasp offsets stay within what the open fingers tolerate, whatever the noise scale.
+    grasp = jnp.array([jnp.clip(z[0], -0.006, 0.006), jnp.clip(z[1], -0.006, 0.006), jnp.clip(z[2], -0.003, 0.01)])
     return grasp, jnp.abs(z[3]) * 3.0, z[4:6] * 2.0
 
 
@@ -153,12 +155,15 @@ def expert_action(env: Env, state: EnvState, rng: jax.Array, noise: ExpertNoise 
 
     phase = jnp.where(holding, 0, jnp.where(p.inside, 1, jnp.where(closed_cmd, 2, 3)))
     dp, drot, grip = jax.tree_util.tree_map(lambda *xs: jnp.stack(xs)[phase], a_hold, a_retreat, a_wait, a_open)
-    return _noisy(jnp.concatenate([dp, drot, jnp.asarray(grip)[None]]), rng, noise)
+    # Action noise is for free-space motion: it fades out close to the grasp and while closing.
+    near_scale = jnp.clip(jnp.linalg.norm(ee - grasp) / NOISE_FADE, 0.0, 1.0) ** 2
+    scale = jnp.stack([jnp.asarray(0.5), jnp.asarray(1.0), jnp.asarray(0.0), near_scale])[phase]
+    return _noisy(jnp.concatenate([dp, drot, jnp.asarray(grip)[None]]), rng, noise, scale)
 
 
-def _noisy(action, rng, noise: ExpertNoise):
+def _noisy(action, rng, noise: ExpertNoise, scale=1.0):
     k_a, k_p = jax.random.split(rng)
-    eps = jax.random.normal(k_a, (6,)) * jnp.array([1.0, 1.0, 1.0, 2.0, 2.0, 2.0]) * noise.action_std
+    eps = jax.random.normal(k_a, (6,)) * jnp.array([1.0, 1.0, 1.0, 2.0, 2.0, 2.0]) * noise.action_std * scale
     pause = jax.random.bernoulli(k_p, noise.pause_prob)
     motion = jnp.where(pause, 0.0, action[:6] + eps)
     return jnp.concatenate([motion, action[6:]]).astype(jnp.float32)
