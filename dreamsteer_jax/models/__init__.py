@@ -33,3 +33,31 @@ class ModelParams:
     def num_params(self) -> int:
         """Scalar count of the ``nnx.Param`` entries."""
         return int(sum(np.prod(np.shape(x)) for x in jax.tree.leaves(nnx.filter_state(self.state, nnx.Param))))
+
+
+class FunctionalModel:
+    """Base of the functional wrappers whose methods take the module state as ``params``.
+
+    Subclasses set ``module_cls`` (an NNX module built as ``module_cls(cfg, rngs=...)``):
+    ``wrapper = Sub(cfg); params = wrapper.init(rng)`` or ``wrapper, params = Sub.from_model(m)``;
+    ``wrapper.model(params)`` merges inside jitted code.
+    """
+
+    module_cls: type
+
+    def __init__(self, cfg, graphdef=None):
+        self.cfg = cfg
+        if graphdef is None:
+            graphdef, _ = nnx.split(nnx.eval_shape(lambda: self.module_cls(cfg, rngs=nnx.Rngs(0))))
+        self.graphdef = graphdef
+
+    @classmethod
+    def from_model(cls, model: nnx.Module):
+        graphdef, params = nnx.split(model)
+        return cls(model.cfg, graphdef), params
+
+    def init(self, rng: jax.Array) -> nnx.State:
+        return nnx.split(self.module_cls(self.cfg, rngs=nnx.Rngs(rng)))[1]
+
+    def model(self, params: nnx.State) -> nnx.Module:
+        return nnx.merge(self.graphdef, params)

@@ -61,6 +61,7 @@ import jax.numpy as jnp
 from flax import nnx
 from jaxtyping import Array, Bool, Float, Int, PRNGKeyArray
 
+from dreamsteer_jax.models import FunctionalModel
 from dreamsteer_jax.models import text as text_lib
 from dreamsteer_jax.models.encoders import (
     MLP,
@@ -337,7 +338,7 @@ def check_num_samples(K) -> None:
         raise ValueError(f"K: expected >= 1, got {K}")
 
 
-class FlowPolicy:
+class FlowPolicy(FunctionalModel):
     """``Policy`` over a ``FlowPolicyModel``: holds the graphdef, takes the state as ``params``.
 
     ``policy = FlowPolicy(cfg); params = policy.init(rng)`` or, after training,
@@ -345,23 +346,11 @@ class FlowPolicy:
     ``jax.jit(policy.sample, static_argnames="K")``.
     """
 
-    def __init__(self, cfg: PolicyConfig, graphdef=None):
-        self.cfg = cfg
-        self.horizon = cfg.horizon
-        if graphdef is None:
-            graphdef, _ = nnx.split(nnx.eval_shape(lambda: FlowPolicyModel(cfg, rngs=nnx.Rngs(0))))
-        self.graphdef = graphdef
+    module_cls = FlowPolicyModel
 
-    @classmethod
-    def from_model(cls, model: FlowPolicyModel) -> tuple[FlowPolicy, nnx.State]:
-        graphdef, params = nnx.split(model)
-        return cls(model.cfg, graphdef), params
-
-    def init(self, rng: PRNGKeyArray) -> nnx.State:
-        return nnx.split(FlowPolicyModel(self.cfg, rngs=nnx.Rngs(rng)))[1]
-
-    def model(self, params: nnx.State) -> FlowPolicyModel:
-        return nnx.merge(self.graphdef, params)
+    @property
+    def horizon(self) -> int:
+        return self.cfg.horizon
 
     def sample(
         self, params: nnx.State, obs: Observation, instruction_tokens: Int[Array, "L"], rng: PRNGKeyArray, K: int

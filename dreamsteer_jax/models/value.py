@@ -36,6 +36,7 @@ import jax.numpy as jnp
 from flax import nnx
 from jaxtyping import Array, Float, Int, PRNGKeyArray, UInt8
 
+from dreamsteer_jax.models import FunctionalModel
 from dreamsteer_jax.models import text as text_lib
 from dreamsteer_jax.models.encoders import MLP, ConvEncoder, check_image
 
@@ -164,26 +165,11 @@ class ValueModel(nnx.Module):
         return _odd_tanh(logits).sum()
 
 
-class ValueCritic:
+class ValueCritic(FunctionalModel):
     """Functional wrapper: ``critic = ValueCritic(cfg); params = critic.init(rng)`` or
     ``critic, params = ValueCritic.from_model(model)``; methods take ``params`` first."""
 
-    def __init__(self, cfg: ValueConfig, graphdef=None):
-        self.cfg = cfg
-        if graphdef is None:
-            graphdef, _ = nnx.split(nnx.eval_shape(lambda: ValueModel(cfg, rngs=nnx.Rngs(0))))
-        self.graphdef = graphdef
-
-    @classmethod
-    def from_model(cls, model: ValueModel) -> tuple[ValueCritic, nnx.State]:
-        graphdef, params = nnx.split(model)
-        return cls(model.cfg, graphdef), params
-
-    def init(self, rng: PRNGKeyArray) -> nnx.State:
-        return nnx.split(ValueModel(self.cfg, rngs=nnx.Rngs(rng)))[1]
-
-    def model(self, params: nnx.State) -> ValueModel:
-        return nnx.merge(self.graphdef, params)
+    module_cls = ValueModel
 
     def progress(self, params, image_prev, image_next, instruction_tokens) -> Float[Array, ""]:
         return self.model(params).progress(image_prev, image_next, instruction_tokens)

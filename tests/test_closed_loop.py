@@ -1,0 +1,55 @@
+"""Closed-loop steering on the tiny preset: the oracle's true rollout equals stepping the
+simulator, and one steered episode runs end to end (random weights; shapes and invariants)."""
+
+import dataclasses
+
+import jax
+import numpy as np
+import pytest
+
+from dreamsteer_jax.bundle import random_bundle
+from dreamsteer_jax.eval.closed_loop import run_episodes, summarize
+from dreamsteer_jax.models import text as text_lib
+from dreamsteer_jax.sim.env import make_env
+from dreamsteer_jax.steer.pipeline import SteerConfig, method, true_rollouts
+
+
+@pytest.fixture(scope="module")
+def setup():
+    cfg, system, params = random_bundle("tiny")
+    env = make_env("policy_train", dataclasses.replace(cfg.env, episode_length=10))
+    return cfg, system, params, env
+
+
+def test_oracle_rollout_equals_stepping_the_simulator(setup):
+    _, _, _, env = setup
+    state = jax.jit(env.reset)(jax.random.key(0))
+    chunks = 0.02 * jax.random.normal(jax.random.key(1), (2, 3, 7))
+    frames, progress = jax.jit(lambda s, a: true_rollouts(env, s, a))(state, chunks)
+    step, observe = jax.jit(env.step), jax.jit(env.observe)
+    for c in range(2):
+        s = state
+        for t in range(3):
+            s = step(s, chunks[c, t])
+            np.testing.assert_array_equal(frames[c, t], observe(s).images)
+            np.testing.assert_allclose(progress[c, t], env.privileged(s).progress, atol=1e-6)
+
+
+def test_one_steered_episode_end_to_end(setup):
+    cfg, system, params, env = setup
+    tok = text_lib.Tokenizer.from_config(cfg.policy.text)
+    steer_cfg = SteerConfig(max_samples=3)
+    res = run_episodes(env, system, params, steer_cfg, cfg.execute_steps, tok,
+                       [method("full")[1], method("policy")[1]], 2, seed=0, rng_index=np.array([0, 0]))
+    n_steer = env.cfg.episode_length // cfg.execute_steps
+    assert res.chosen_source.shape == (2, n_steer)
+    assert res.scores.shape == (2, n_steer, steer_cfg.num_candidates)
+    assert (res.chosen_source[1] == 0).all()  # "policy" always executes the first policy sample
+    best = np.argmax(res.scores[0], -1)  # "full" executes the best-scored candidate each step
+    k = steer_cfg.max_samples
+    np.testing.assert_array_equal(res.chosen_source[0], np.where(best < k, best, 100 + best - k))
+    assert res.target_object[0] == res.target_object[1]  # paired: the same initial scene
+    summary = summarize(env, res)
+    assert summary["overall"]["trials"] == 2
+    with pytest.raises(ValueError, match="num_samples: expected in \\[1, 3\\], got 4"):
+        run_episodes(env, system, params, steer_cfg, cfg.execute_steps, tok, method("full")[1], 1, num_samples=4)
