@@ -25,6 +25,7 @@ import jax.numpy as jnp
 from flax import nnx
 
 from dreamsteer_jax.configs import Config, get_config
+from dreamsteer_jax.manifests import read_versioned_json, write_json_atomic
 from dreamsteer_jax.models import ModelParams
 from dreamsteer_jax.models import policy as policy_lib
 from dreamsteer_jax.models import value as value_lib
@@ -61,23 +62,11 @@ def write_manifest(out: str | os.PathLike, cfg: Config, components=COMPONENTS, e
     out.mkdir(parents=True, exist_ok=True)
     manifest = {"format_version": FORMAT_VERSION, "preset": cfg.name, "config": json.loads(json.dumps(cfg.to_dict())),
                 "components": list(components), **(extra or {})}
-    tmp = out / ".bundle.json.tmp"
-    tmp.write_text(json.dumps(manifest, indent=1))
-    os.replace(tmp, out / "bundle.json")
-    return out / "bundle.json"
+    return write_json_atomic(out / "bundle.json", manifest)
 
 
 def read_manifest(path: str | os.PathLike, cfg: Config) -> dict:
-    p = Path(path) / "bundle.json"
-    if not p.exists():
-        raise FileNotFoundError(f"checkpoint bundle '{path}': no bundle.json")
-    try:
-        manifest = json.loads(p.read_text())
-    except json.JSONDecodeError as e:
-        raise ValueError(f"checkpoint bundle '{path}': bundle.json is not valid JSON ({e})") from e
-    if manifest.get("format_version") != FORMAT_VERSION:
-        raise ValueError(f"checkpoint bundle '{path}': format_version expected {FORMAT_VERSION}, "
-                         f"got {manifest.get('format_version')}")
+    manifest = read_versioned_json(path, "bundle.json", FORMAT_VERSION, "checkpoint bundle")
     want = json.loads(json.dumps(cfg.to_dict()))
     for part in ("vision", "world_model", "policy", "value"):
         diff = _first_difference(manifest["config"].get(part), want[part], f"config.{part}")

@@ -23,6 +23,8 @@ from typing import Any, Mapping, Sequence
 
 import numpy as np
 
+from dreamsteer_jax.manifests import read_versioned_json, write_json_atomic
+
 FORMAT_VERSION = 1
 
 # field -> (trailing shape description, dtype); the trailing shape is checked against the data.
@@ -112,24 +114,12 @@ class ShardWriter:
             "fields": self.fields,
             "config": self.config,
         }
-        tmp = self.out / ".manifest.json.tmp"
-        tmp.write_text(json.dumps(manifest, indent=1))
-        os.replace(tmp, self.out / "manifest.json")
+        write_json_atomic(self.out / "manifest.json", manifest)
 
 
 def read_manifest(path: str | os.PathLike) -> dict:
-    p = Path(path) / "manifest.json"
-    if not p.exists():
-        raise FileNotFoundError(f"dataset '{path}': no manifest.json (is this a `dreamsteer generate --out` folder?)")
-    try:
-        manifest = json.loads(p.read_text())
-    except json.JSONDecodeError as e:
-        raise ValueError(f"dataset '{path}': manifest.json is not valid JSON ({e})") from e
-    if manifest.get("format_version") != FORMAT_VERSION:
-        raise ValueError(
-            f"dataset '{path}': format_version expected {FORMAT_VERSION}, got {manifest.get('format_version')}"
-        )
-    return manifest
+    return read_versioned_json(path, "manifest.json", FORMAT_VERSION, "dataset",
+                               " (is this a `dreamsteer generate --out` folder?)")
 
 
 def load_shard(path: str | os.PathLike, name: str, mmap: bool = True) -> tuple[dict[str, np.ndarray], list[dict]]:
