@@ -122,13 +122,13 @@
   </worldbody>
 
   <actuator>
-    <position name="act1" joint="joint1" kp="4500" kv="200" forcerange="-87 87" ctrlrange="-2.8973 2.8973"/>
-    <position name="act2" joint="joint2" kp="4500" kv="200" forcerange="-87 87" ctrlrange="-1.7628 1.7628"/>
-    <position name="act3" joint="joint3" kp="3500" kv="150" forcerange="-87 87" ctrlrange="-2.8973 2.8973"/>
-    <position name="act4" joint="joint4" kp="3500" kv="150" forcerange="-87 87" ctrlrange="-3.0718 -0.0698"/>
-    <position name="act5" joint="joint5" kp="2000" kv="60" forcerange="-40 40" ctrlrange="-2.8973 2.8973"/>
-    <position name="act6" joint="joint6" kp="2000" kv="60" forcerange="-40 40" ctrlrange="-0.0175 3.7525"/>
-    <position name="act7" joint="joint7" kp="2000" kv="60" forcerange="-40 40" ctrlrange="-2.8973 2.8973"/>
+    <position name="act1" joint="joint1" kp="4500" kv="140" forcerange="-87 87" ctrlrange="-2.8973 2.8973"/>
+    <position name="act2" joint="joint2" kp="4500" kv="140" forcerange="-87 87" ctrlrange="-1.7628 1.7628"/>
+    <position name="act3" joint="joint3" kp="3500" kv="105" forcerange="-87 87" ctrlrange="-2.8973 2.8973"/>
+    <position name="act4" joint="joint4" kp="3500" kv="105" forcerange="-87 87" ctrlrange="-3.0718 -0.0698"/>
+    <position name="act5" joint="joint5" kp="2000" kv="40" forcerange="-40 40" ctrlrange="-2.8973 2.8973"/>
+    <position name="act6" joint="joint6" kp="2000" kv="40" forcerange="-40 40" ctrlrange="-0.0175 3.7525"/>
+    <position name="act7" joint="joint7" kp="2000" kv="40" forcerange="-40 40" ctrlrange="-2.8973 2.8973"/>
     <position name="act_finger_left" joint="finger_left" kp="300" kv="6" forcerange="-15 15" ctrlrange="0 0.04"/>
     <position name="act_finger_right" joint="finger_right" kp="300" kv="6" forcerange="-15 15" ctrlrange="0 0.04"/>
   </actuator>
