@@ -40,9 +40,9 @@ for split in ("policy_train", "heldout_ood", "instruction_following"):
 # Views the preset does not render are zeros with `view_mask=False`.
 
 # %%
-tasks = ("policy_train", "heldout_ood", "instruction_following")
-fig, axes = plt.subplots(len(tasks), 1, figsize=(9, 3 * len(tasks)))
-for ax, task in zip(axes, tasks):
+tasks = os.environ.get("DREAMSTEER_NOTEBOOK_TASKS", "policy_train,heldout_ood,instruction_following").split(",")
+fig, axes = plt.subplots(len(tasks), 1, figsize=(9, 3 * len(tasks)), squeeze=False)
+for ax, task in zip(axes[:, 0], tasks):
     env = make_env(task, PRESET)
     state = jax.jit(env.reset)(jax.random.key(3))
     obs = jax.jit(env.observe)(state)
