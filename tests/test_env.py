@@ -279,6 +279,11 @@ def test_check_action_rejects_tracers():
         jax.jit(E.check_action)(jnp.zeros(7))
 
 
+def test_reset_rejects_a_batch_of_keys(env):
+    with pytest.raises(ValueError, match=r"rng: expected one PRNG key .*vmap for batches\), got \(3, 2\)"):
+        env.reset(jax.random.split(jax.random.PRNGKey(0), 3))
+
+
 def test_make_env_bad_names():
     with pytest.raises(KeyError, match=r"unknown task 'nope'; valid tasks: policy_train"):
         E.make_env("nope", "tiny")

@@ -1,7 +1,6 @@
 """sim.expert: the scripted expert solves tiny-preset episodes; play / primitives policies; noise."""
 
 import jax
-import jax.numpy as jnp
 import numpy as np
 import pytest
 

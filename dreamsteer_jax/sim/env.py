@@ -14,6 +14,14 @@ replaces non-finite entries by 0 (call ``check_action`` outside jit to reject th
 clamps the target to the workspace, solves damped least-squares IK from the measured joints
 and hands the joint targets to ``step_joint_targets``, which ramps the position actuators'
 targets over the first ``ramp_fraction`` of the physics substeps (``lax.fori_loop``).
+
+Physics (assets/panda.xml, scene.py): timestep 5 ms, 20 substeps per control step, implicitfast,
+Newton solver (6 iterations), pyramidal cones, condim 3, explicit contact pairs only, MJX broad
+phase capped at 16 pairs per collision-function group and 32 contacts. Arm: position actuators
+kp 4500/4500/3500/3500/2000/2000/2000, damping kv near critical, gravity compensation, armature 0.1;
+a step of 0.04 m is tracked to 95-99% within the control step. Gripper: two slide fingers, one
+position actuator each (same command), kp 300, force <= 15 N, stiff pad contacts (solref 0.01),
+friction 1.6. Objects not in the episode are parked far away, gravity cancelled, alpha 0.
 """
 
 from __future__ import annotations
@@ -26,7 +34,7 @@ import jax
 import jax.numpy as jnp
 import mujoco
 import numpy as np
-from jaxtyping import Array, Bool, Float, Int, UInt8
+from jaxtyping import Array, Bool, Float, Int
 from mujoco import mjx
 
 from dreamsteer_jax.sim import kinematics as kin
@@ -195,6 +203,9 @@ class Env:
         self._obj_rgba = np.asarray([o.rgba for o in task.objects], np.float32)
         self._catalogue_ids = np.asarray(task.catalogue_ids, np.int32)
         self._scenes = self._scene_tables(task)
+        body_slot = np.full(mj_model.nbody, -1, np.int32)
+        body_slot[info.obj_body] = np.arange(self.num_slots)
+        self._geom_slot = body_slot[mj_model.geom_bodyid]  # slot owning each geom, -1 if none
         g = float(np.linalg.norm(mj_model.opt.gravity))
         self._park_force = np.asarray(mj_model.body_subtreemass[info.obj_body] * g, np.float32)
 
@@ -293,7 +304,10 @@ class Env:
         return rec_xy, rec_yaw, obj_xy, obj_yaw, ok
 
     def reset(self, rng: jax.Array) -> EnvState:
-        """A new episode from ``rng`` (deterministic in it)."""
+        """A new episode from ``rng`` (deterministic in it): scene, target, receptacle, distractors,
+        poses, colours and a perturbed home configuration with the gripper open."""
+        if rng.shape not in ((), (2,)):
+            raise ValueError(f"rng: expected one PRNG key (shape () or (2,); vmap for batches), got {rng.shape}")
         info, m = self.info, self.mj_model
         k_ep, k_layout, k_q, k_col, k_state = jax.random.split(rng, 5)
         target, tslot, rec, slot_object = self._sample_episode(k_ep)
@@ -323,17 +337,15 @@ class Env:
         if self.task.random_colours:
             rgb = jax.random.uniform(k_col, (self.num_slots, 3), minval=0.05, maxval=0.95)
             colour = jnp.concatenate([rgb, jnp.ones((self.num_slots, 1))], -1)
-        colour = colour.at[:, 3].set(jnp.where(active, 1.0, 0.0))  # parked slots are not drawn
+        colour = colour.at[:, 3].set(1.0)
         cg = jnp.asarray(info.colour_geoms)
         rgba = jnp.asarray(self.render_static.geom_rgba, jnp.float32)
         rgba = rgba.at[jnp.where(cg >= 0, cg, self.ngeom)].set(
             jnp.broadcast_to(colour[:, None, :], cg.shape + (4,)), mode="drop")
-        # Parked slots' extra parts (fixed colours) are hidden too.
-        all_geoms = jnp.arange(self.ngeom)
-        body_slot = jnp.full((m.nbody,), -1, jnp.int32).at[info.obj_body].set(jnp.arange(self.num_slots))
-        gslot = body_slot[jnp.asarray(m.geom_bodyid)]
+        # Every geom of a parked slot gets alpha 0: the renderer skips it.
+        gslot = jnp.asarray(self._geom_slot)
         hidden = (gslot >= 0) & ~active[jnp.maximum(gslot, 0)]
-        rgba = rgba.at[all_geoms, 3].set(jnp.where(hidden, 0.0, rgba[:, 3]))
+        rgba = rgba.at[:, 3].set(jnp.where(hidden, 0.0, rgba[:, 3]))
 
         return EnvState(
             data=data, rng=k_state, step=jnp.zeros((), jnp.int32), target_object=target, target_slot=tslot,
