@@ -29,16 +29,6 @@ from dreamsteer_jax.sim.env import Env, make_env
 TAIL_STEPS = 10
 
 
-def executed_action(env: Env, action: jax.Array) -> jax.Array:
-    """The action as the env executes it: translation clipped per axis, rotation-vector norm
-    capped, gripper in [0, 1], non-finite entries zeroed (mirrors ``Env.cartesian_target``)."""
-    cfg = env.cfg
-    a = jnp.nan_to_num(action.astype(jnp.float32))
-    dp = jnp.clip(a[:3], -cfg.max_translation, cfg.max_translation)
-    drot = a[3:6] * jnp.minimum(1.0, cfg.max_rotation / jnp.maximum(jnp.linalg.norm(a[3:6]), 1e-9))
-    return jnp.concatenate([dp, drot, jnp.clip(a[6:7], 0.0, 1.0)])
-
-
 def make_recorder(env: Env, kinds: Sequence[str], noise_scale: float = 1.0, steps: int | None = None):
     """A pure single-episode recorder ``record(rng, kind_index) -> dict of per-step arrays [T, ...]``.
 
@@ -58,7 +48,7 @@ def make_recorder(env: Env, kinds: Sequence[str], noise_scale: float = 1.0, step
         def body(s, t):
             obs = env.observe(s)
             priv = env.privileged(s)
-            a = executed_action(env, jax.lax.switch(kind_index, branches, s, jax.random.fold_in(rng, t)))
+            a = env.executed_action(jax.lax.switch(kind_index, branches, s, jax.random.fold_in(rng, t)))
             s_next = env.step(s, a)
             rec = dict(images=obs.images, view_mask=obs.view_mask, joint_pos=obs.joint_pos, ee_pos=obs.ee_pos,
                        ee_quat=obs.ee_quat, gripper_width=obs.gripper_width, actions=a,
