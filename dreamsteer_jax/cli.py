@@ -82,7 +82,20 @@ def eval(method: Method = "full", task: str = "heldout_ood", trials: int = 16, p
 COMMANDS = {"demo": demo, "expert": expert, "generate": generate, "train": train, "eval": eval}
 
 
+def _enable_compile_cache() -> None:
+    """JAX's persistent compilation cache (compiling the MJX step dominates short CPU runs)."""
+    import os
+
+    import jax
+
+    path = os.environ.get("JAX_COMPILATION_CACHE_DIR") or os.path.join(
+        os.path.expanduser("~"), ".cache", "dreamsteer_jax", "jax_cache")
+    jax.config.update("jax_compilation_cache_dir", path)
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
+
+
 def main(argv: list[str] | None = None) -> None:
+    _enable_compile_cache()
     tyro.extras.subcommand_cli_from_dict(COMMANDS, args=sys.argv[1:] if argv is None else argv,
                                          description=__doc__.splitlines()[0])
 
