@@ -55,6 +55,7 @@ def main(args: Args) -> None:
     table = jnp.asarray(instruction_table(env, text_lib.Tokenizer.from_config(cfg.policy.text)))
     probe = jax.jit(jax.vmap(make_probe(env, system, SteerConfig()), in_axes=(None, 0, 0, 0)))
     keys = jax.random.split(jax.random.key(args.seed), 2 * args.states)
+    observe = jax.jit(jax.vmap(env.observe))
     advance = np.tile(np.array([0, 15, 30, 45]), args.states // 4 + 1)[: args.states]
     outs, psnrs = [], []
     for start in range(0, args.states, args.batch):
@@ -63,7 +64,7 @@ def main(args: Args) -> None:
         tokens = table[states.target_object, states.receptacle]
         out = jax.device_get(probe(params, states, tokens, keys[args.states:][sl]))
         outs.append(out)
-        obs = jax.device_get(jax.jit(jax.vmap(env.observe))(states))
+        obs = jax.device_get(observe(states))
         psnrs.append(evaluate_psnr(params.vision, np.asarray(obs.images), np.asarray(obs.view_mask)))
         print(f"probed {start + args.batch}/{args.states} states, {time.time() - t0:.0f} s", flush=True)
     res = {k: np.concatenate([o[k] for o in outs]) for k in outs[0]}

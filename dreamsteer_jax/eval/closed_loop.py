@@ -140,12 +140,6 @@ def run_episodes(env, system: SteerSystem, params: SteerParams, steer_cfg: Steer
     return jax.tree.map(lambda *x: np.concatenate(x), *outs)
 
 
-def source_name(source: int, max_samples: int) -> str:
-    if source >= SOURCE_PRIMITIVE:
-        return PRIMITIVE_NAMES[source - SOURCE_PRIMITIVE]
-    return "policy"
-
-
 def summarize(env, result: EpisodeResult, metric: str = "success") -> dict[str, Any]:
     """Overall and per-object rates (Wilson CIs) plus the chosen-source histogram."""
     hits = np.asarray(getattr(result, metric))

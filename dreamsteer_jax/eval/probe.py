@@ -18,6 +18,8 @@ probed states cover reach, grasp and transport, not only the initial scene.
 
 from __future__ import annotations
 
+import functools
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -62,10 +64,15 @@ def make_probe(env, system: SteerSystem, cfg: SteerConfig):
 
 def probe_states(env, rngs: jax.Array, advance_steps: np.ndarray):
     """Initial states advanced by ``advance_steps[i]`` noisy-expert control steps (vmapped)."""
+    return _advance_fn(env, int(np.max(advance_steps)))(rngs, jnp.asarray(advance_steps))
+
+
+@functools.lru_cache(maxsize=4)
+def _advance_fn(env, max_steps: int):
+    """The jitted batch of ``probe_states``, compiled once per (env, max_steps)."""
     from dreamsteer_jax.sim import expert as expert_lib
 
     noise = expert_lib.policy_noise("noisy_expert")
-    max_steps = int(np.max(advance_steps))
 
     def one(rng, n):
         state = env.reset(rng)
@@ -78,4 +85,4 @@ def probe_states(env, rngs: jax.Array, advance_steps: np.ndarray):
         state, _ = jax.lax.scan(body, state, jnp.arange(max_steps))
         return state
 
-    return jax.jit(jax.vmap(one))(rngs, jnp.asarray(advance_steps))
+    return jax.jit(jax.vmap(one))

@@ -32,6 +32,7 @@ import jax.numpy as jnp
 from jaxtyping import Array, Bool, Float, Int, UInt8
 
 from dreamsteer_jax.models import world_model as wm_lib
+from dreamsteer_jax.sim.scene import FINGER_OPEN
 from dreamsteer_jax.steer.candidates import build_candidates, gripper_command_of
 from dreamsteer_jax.steer.selectors import select_by_index, selector_index
 from dreamsteer_jax.types import Candidates, Observation, StepOut
@@ -49,7 +50,7 @@ class SteerConfig:
     scorer: str = "world_model"
     score_view: int = 0  # the left external view, as the paper
     return_imagined: bool = False
-    open_width: float = 0.08  # fully open finger gap (m), for the primitives' held gripper command
+    open_width: float = 2 * FINGER_OPEN  # fully open finger gap (m), for the primitives' held gripper command
     # The critic compares consecutive frames. With the paper's o_hat[t] = o_t, the first pair is
     # (real frame, decoded frame) and the decoder's blur enters every candidate's score; passing
     # o_t through the same encode -> decode puts all H+1 scored frames in one domain.
