@@ -81,7 +81,7 @@ def main(args: Args) -> None:
     finalize_bundle(out, args.preset, extra={"data": {r: [Path(p).name for p in ps] for r, ps in dirs.items()}})
     if args.compact:
         compact_bundle(out, args.preset)
-    check = _first_check(out, args.preset, args.check_trials, args.seed)
+    check = _first_check(out, args.preset, args.check_trials, args.seed) if args.check_trials else []
     rows += check
     for r in check:
         print(r, flush=True)

@@ -101,7 +101,9 @@ def main(args: Args) -> None:
                   "what": "trajectory score (decoded imagined frames) vs true progress gain"})
     vrows.append({"metric": "pairwise_accuracy_imagined", "value": pairwise_ranking_accuracy(s_imag, gain, groups),
                   "n": int(n_states), "what": "as pairwise_accuracy, scoring imagined frames (what steering sees)"})
-    write_results("value_quality", vrows, {r["metric"]: r["value"] for r in vrows}, meta("value_quality"),
+    vrows += selection_rows(res)
+    write_results("value_quality", vrows, {"_".join(filter(None, (r["metric"], r.get("selector")))): r["value"]
+                                           for r in vrows}, meta("value_quality"),
                   args.results)
 
     # --- consistency: value on real vs imagined clips of the same chunks (paper: r = 0.66)
@@ -112,6 +114,27 @@ def main(args: Args) -> None:
                                             "paper_pearson": 0.66}, meta("wm_consistency"), args.results)
     for rr in (summary, vrows, crows):
         print(rr, flush=True)
+
+
+def selection_rows(res) -> list[dict]:
+    """One-step steering offline: the true progress gain of the candidate each selector picks, per
+    probed state, averaged. ``best`` is the ceiling (oracle_all's choice), ``policy`` the first
+    policy sample (no steering), ``random`` the mean over candidates; ``argmax_real`` scores true
+    frames (oracle_world's choice) and ``argmax_imagined`` decoded imagination (DreamSteer's)."""
+    import numpy as np
+
+    from dreamsteer_jax.steer.candidates import SOURCE_PRIMITIVE
+
+    gain = res["gain"]  # [S, C]
+    rows_idx = np.arange(gain.shape[0])
+    picks = {"best": gain.argmax(1), "policy": np.zeros(gain.shape[0], int),
+             "argmax_real": res["score_real"].argmax(1), "argmax_imagined": res["score_imagined"].argmax(1)}
+    out = [{"metric": "selection_gain", "selector": "random", "value": float(gain.mean()), "n": int(gain.shape[0])}]
+    for name, idx in picks.items():
+        out.append({"metric": "selection_gain", "selector": name, "value": float(gain[rows_idx, idx].mean()),
+                    "primitive_rate": float((res["source"][rows_idx, idx] >= SOURCE_PRIMITIVE).mean()),
+                    "n": int(gain.shape[0])})
+    return out
 
 
 def _plot(rows, path):

@@ -101,3 +101,21 @@ def test_writer_rejects_bad_arrays(tmp_path):
         w.add(missing, _meta(2))
     with pytest.raises(ValueError, match="expected 2 entries, got 1"):
         w.add(eps, _meta(1))
+
+
+def test_prefetcher_returns_the_same_batches_in_any_order():
+    from dreamsteer_jax.data.prefetch import Prefetcher
+
+    calls = []
+
+    def get_batch(step):
+        calls.append(step)
+        return {"x": np.full((2,), step)}
+
+    with Prefetcher(get_batch, workers=2, depth=3) as pf:
+        order = [0, 1, 2, 3, 0, 1, 7, 8, 2]  # in order, a restart and a jump
+        got = [int(pf(s)["x"][0]) for s in order]
+    assert got == order
+    assert set(calls) >= set(order)
+    with pytest.raises(ValueError, match="workers"):
+        Prefetcher(get_batch, workers=0)

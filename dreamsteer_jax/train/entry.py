@@ -21,6 +21,7 @@ from typing import Sequence
 
 from dreamsteer_jax.configs import Config, get_config
 from dreamsteer_jax.data.loader import WindowLoader
+from dreamsteer_jax.data.prefetch import Prefetcher
 from dreamsteer_jax.models import vision as vision_lib
 from dreamsteer_jax.train import trainer
 
@@ -57,13 +58,15 @@ def train_component(component: str, preset: str, data: Sequence[str], out: str, 
         raise ValueError("train: no --data folders given")
     cfg = get_config(preset)
     tc = _train_cfg(cfg, component, steps, batch_size, seed)
+    workers = max(1, min(8, (os.cpu_count() or 2) - 1))
+    batches = lambda loader: Prefetcher(loader.batch, workers=workers)  # noqa: E731  (same batches, built ahead)
     run_dir = os.path.join(out, "runs", COMPONENT_DIRS[component])
     if component == "tokenizer":
         from dreamsteer_jax.train.tokenizer_train import train_tokenizer
 
         loader = WindowLoader(data, window=1, batch_size=tc.batch_size, seed=seed,
                               fields=("images", "view_mask", "valid"))
-        _, history = train_tokenizer(cfg.vision, loader.batch, tc, run_dir, progress=progress)
+        _, history = train_tokenizer(cfg.vision, batches(loader), tc, run_dir, progress=progress)
         _move(run_dir, "tokenizer", out)
     elif component == "world-model":
         from dreamsteer_jax.train.wm_train import train_world_model
@@ -71,14 +74,14 @@ def train_component(component: str, preset: str, data: Sequence[str], out: str, 
         vision_params = _tokenizer_params(cfg, tokenizer, out)
         loader = WindowLoader(data, window=cfg.train.wm_window, batch_size=tc.batch_size, seed=seed)
         _, history = train_world_model(cfg.world_model, vision_lib.ConvTokenizer(cfg.vision), vision_params,
-                                       loader.batch, tc, run_dir, loss_cfg=cfg.train.wm_loss, progress=progress)
+                                       batches(loader), tc, run_dir, loss_cfg=cfg.train.wm_loss, progress=progress)
         _move(run_dir, "world_model", out)
     elif component == "policy":
         from dreamsteer_jax.train.policy_train import train_policy
 
         loader = WindowLoader(data, window=cfg.policy.horizon + 1, batch_size=tc.batch_size, seed=seed,
                               episode_filter=lambda m: m["kind"] == "noisy_expert")
-        _, history = train_policy(cfg.policy, loader.batch, tc, run_dir, progress=progress)
+        _, history = train_policy(cfg.policy, batches(loader), tc, run_dir, progress=progress)
         _move(run_dir, "model", out, "policy")
     else:
         from dreamsteer_jax.train.value_train import tokenizer_reconstruct, train_value
@@ -87,7 +90,7 @@ def train_component(component: str, preset: str, data: Sequence[str], out: str, 
         reconstruct = tokenizer_reconstruct(vision_lib.ConvTokenizer(cfg.vision), vision_params,
                                             cfg.vision.num_views, cfg.value.view_index)
         loader = WindowLoader(data, window=2 * cfg.value.max_gap + 1, batch_size=tc.batch_size, seed=seed)
-        _, history = train_value(cfg.value, loader.batch, tc, run_dir, reconstruct=reconstruct, progress=progress)
+        _, history = train_value(cfg.value, batches(loader), tc, run_dir, reconstruct=reconstruct, progress=progress)
         _move(run_dir, "model", out, "value")
     return history
 

@@ -1,17 +1,40 @@
-# One GPU job, end to end: the sim bundle (data -> models -> bundle -> first check), then the
-# imagination probes and the OOD table at reduced trial counts. Each stage has its own time limit
-# and results are re-packed after each stage, so a stage that runs out of time costs only itself.
+# One GPU job, in stages: the sim bundle (data -> models -> bundle), the imagination probes, the
+# base policy report, the steering tables and the speed benchmarks. Each stage has its own time
+# limit and results are re-packed after each stage, so a stage that runs out of time costs only
+# itself. Pick stages with STAGES (default: all, in this order):
+#
+#   STAGES="build probe" T_BUILD=440 bash experiments/gpu/build.sh            # carry .whl
+#   STAGES="policy ood" BUNDLE=runs/sim_bundle bash experiments/gpu/build.sh  # carry .whl runs/sim_bundle
+#
+# Without "build", BUNDLE names a bundle folder carried to the machine. Everything lands in $OUT:
+# results.tar (the results/ files), log.txt, and for "build" the bundle as sim_bundle.tar.part-*
+# (15 MB pieces: `cat sim_bundle.tar.part-* | tar -x -C runs`).
 set -o pipefail
 . experiments/gpu/setup.sh || exit 1
 R=/tmp/results; mkdir -p $R
+STAGES=${STAGES:-"build probe policy ood instruction proposal latency bench sim"}
+BUNDLE=${BUNDLE:-/tmp/sim_bundle}
 pack() { tar -C /tmp -cf "$OUT/results.tar" results; }
-stage() { local limit=$1; shift; timeout "$limit" "$@" 2>&1 | grep -v -e warp -e 'it/s]' -e 's/it]' | tee -a "$OUT/log.txt"; pack; }
-stage ${T_BUILD:-330} python3 experiments/build_sim_bundle.py --out /tmp/sim_bundle --data /tmp/sim_data --results $R \
-  --gen-batch 256 ${BUILD_ARGS:-}
-[ -f /tmp/sim_bundle/bundle.json ] && tar -C /tmp -cf "$OUT/sim_bundle.tar" sim_bundle
-rm -rf /tmp/sim_data
-stage ${T_PROBE:-80} python3 experiments/imagination_quality.py --checkpoints /tmp/sim_bundle --states ${PROBE_STATES:-128} --results $R
-stage ${T_TABLE:-150} python3 experiments/steering_tables.py --checkpoints /tmp/sim_bundle --tables ood_objects \
-  --trials ${TRIALS:-50} --oracle-trials ${ORACLE_TRIALS:-25} --results $R
-stage ${T_SIM:-40} python3 benchmarks/sim_throughput.py --batches ${SIM_BATCHES:-1024} --steps 10 --repeats 2 --results $R
+stage() { local limit=$1; shift; echo "== $(date +%T) $*" | tee -a "$OUT/log.txt"
+  timeout "$limit" "$@" 2>&1 | grep -v -e warp -e 'it/s]' -e 's/it]' | tee -a "$OUT/log.txt"; pack; }
+has() { [[ " $STAGES " == *" $1 "* ]]; }
+if has build; then
+  stage ${T_BUILD:-440} python3 experiments/build_sim_bundle.py --out /tmp/sim_bundle --data /tmp/sim_data \
+    --results $R --gen-batch 256 --check-trials 0 ${BUILD_ARGS:-}
+  [ -f /tmp/sim_bundle/bundle.json ] && tar -C /tmp -cf - sim_bundle | split -b 15M - "$OUT/sim_bundle.tar.part-"
+  rm -rf /tmp/sim_data; BUNDLE=/tmp/sim_bundle
+fi
+TABLES="python3 experiments/steering_tables.py --checkpoints $BUNDLE --results $R"
+has probe && stage ${T_PROBE:-90} python3 experiments/imagination_quality.py --checkpoints $BUNDLE \
+  --states ${PROBE_STATES:-256} --results $R
+has policy && stage ${T_POLICY:-120} python3 experiments/policy_quality.py --checkpoints $BUNDLE \
+  --trials ${POLICY_TRIALS:-200} --results $R
+has ood && stage ${T_OOD:-300} $TABLES --tables ood_objects --trials ${TRIALS:-100} --oracle-trials ${ORACLE_TRIALS:-50}
+has instruction && stage ${T_INSTR:-200} $TABLES --tables instruction_following --trials ${TRIALS:-100} \
+  --oracle-trials ${ORACLE_TRIALS:-50}
+has proposal && stage ${T_PROP:-200} $TABLES --tables proposal_count --k-trials ${TRIALS:-100}
+has latency && stage ${T_LAT:-120} python3 experiments/latency.py --checkpoints $BUNDLE --results $R
+has bench && stage ${T_BENCH:-400} bash benchmarks/gpu_bench.sh $R
+has sim && stage ${T_SIM:-60} python3 benchmarks/sim_throughput.py --batches ${SIM_BATCHES:-"1024 4096"} --steps 10 \
+  --repeats 2 --results $R
 ls -la "$OUT"
