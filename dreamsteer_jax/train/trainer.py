@@ -11,12 +11,26 @@ asynchronous and atomic, every ``ckpt_every`` steps and at the end; a rerun with
 
 Step numbering: ``step`` in logs and checkpoints counts completed updates (1..steps); the
 update that produces step ``s`` consumes ``get_batch(s - 1)`` and ``fold_in(key, s - 1)``.
+
+Numerical health (every logged row): ``grad_norm`` (global norm before clipping) and its maximum
+over the logging window ``grad_norm_max``; ``loss_spike``, the loss over its running mean (an
+exponential moving average per objective, decay ``LOSS_EMA_DECAY``, of finite losses only; 1.0 on
+an objective's first step; meant for non-negative losses) and the window maximum
+``loss_spike_max``; ``nonfinite_steps`` (updates in the window whose loss, gradient norm or any
+reported metric was NaN/inf) and ``nonfinite_total`` (since step 0: a resumed run continues the
+count from the last row of ``metrics.jsonl``). These statistics ride beside the train state, not in
+it, so checkpoints keep their structure and a run may resume with a different set of objectives.
+``TrainConfig.nonfinite`` decides what such an update does: ``"off"`` applies it anyway (counted
+only), ``"skip"`` drops it (parameters, optimizer and module state keep their previous values; the
+step still advances, so the data order is unchanged), ``"raise"`` stops with ``NonFiniteError``
+naming the offending metrics (one host sync per step; the last checkpoint stays the newest).
 """
 
 from __future__ import annotations
 
 import dataclasses
 import json
+import logging
 import os
 import time
 from collections.abc import Callable, Mapping
@@ -37,6 +51,13 @@ LossFn = Callable[[nnx.Module, dict, jax.Array], tuple[jax.Array, dict]]
 """(model, batch, rng) -> (scalar loss, metrics dict of scalars)."""
 
 END_LR_FRACTION = 0.05  # cosine decays to 5% of the peak lr
+LOSS_EMA_DECAY = 0.98  # running mean of each objective's loss, for ``loss_spike``
+NONFINITE_POLICIES = ("off", "skip", "raise")
+log = logging.getLogger(__name__)
+
+
+class NonFiniteError(FloatingPointError):
+    """A training update produced NaN/inf metrics with ``TrainConfig.nonfinite="raise"``."""
 
 
 @dataclasses.dataclass(frozen=True)
@@ -54,14 +75,31 @@ class TrainConfig:
     ckpt_every: int = 200
     keep_checkpoints: int = 3
     seed: int = 0
+    # Wall-clock budget of one fit call (s): past it, training stops after the current step and
+    # saves, so a job with a hard time limit keeps what it trained (the lr schedule is not rescaled;
+    # a later call with the same out_dir resumes from the saved step). None: no limit.
+    time_limit_s: float | None = None
+    nonfinite: str = "off"  # NaN/inf updates: "off" (apply, count), "skip" (drop, count), "raise"
 
     def __post_init__(self):
+        for name in ("steps", "batch_size", "log_every", "ckpt_every", "keep_checkpoints", "warmup_steps", "seed"):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, (int, np.integer)):
+                raise TypeError(f"TrainConfig.{name}: expected an int, got {type(v).__name__} {v!r}")
+        for name in ("lr", "grad_clip", "weight_decay"):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, (int, float, np.number)) or not np.isfinite(v):
+                raise ValueError(f"TrainConfig.{name}: expected a finite number, got {v!r}")
+        if self.nonfinite not in NONFINITE_POLICIES:
+            raise ValueError(f"TrainConfig.nonfinite: expected one of {NONFINITE_POLICIES}, got {self.nonfinite!r}")
         for name in ("steps", "batch_size", "log_every", "ckpt_every", "keep_checkpoints"):
             if getattr(self, name) < 1:
                 raise ValueError(f"TrainConfig.{name}: expected >= 1, got {getattr(self, name)}")
         for name in ("lr", "grad_clip"):
             if not getattr(self, name) > 0:
                 raise ValueError(f"TrainConfig.{name}: expected > 0, got {getattr(self, name)}")
+        if self.time_limit_s is not None and not self.time_limit_s > 0:
+            raise ValueError(f"TrainConfig.time_limit_s: expected > 0 or None, got {self.time_limit_s}")
         if self.weight_decay < 0 or self.warmup_steps < 0:
             raise ValueError(
                 "TrainConfig.weight_decay / warmup_steps: expected >= 0, got "
@@ -112,16 +150,27 @@ class TrainState:
     rest: nnx.State  # non-trainable module state (rng counters, statistics, ...)
 
 
+def init_health(num_objectives: int, nonfinite_steps: int = 0) -> dict[str, jax.Array]:
+    """Numerical-health statistics carried beside the train state (not checkpointed):
+    ``loss_ema`` / ``ema_steps`` per objective (sorted name order) and ``nonfinite_steps``."""
+    return {
+        "loss_ema": jnp.zeros((num_objectives,), jnp.float32),
+        "ema_steps": jnp.zeros((num_objectives,), jnp.int32),
+        "nonfinite_steps": jnp.asarray(nonfinite_steps, jnp.int32),
+    }
+
+
 def _cast_floats(tree, dtype):
     return jax.tree.map(
         lambda x: x.astype(dtype) if jnp.issubdtype(jnp.result_type(x), jnp.floating) else x, tree
     )
 
 
-def _make_update(graphdef, loss_fn: LossFn, tx, lr_schedule, bf16: bool):
-    """The pure update for one objective: (state, batch, rng) -> (state, metrics)."""
+def _make_update(graphdef, loss_fn: LossFn, tx, lr_schedule, bf16: bool, index: int = 0, nonfinite: str = "off"):
+    """The pure update for objective number ``index``:
+    (state, health, batch, rng) -> (state, health, metrics)."""
 
-    def update(state: TrainState, batch: dict, rng: jax.Array):
+    def update(state: TrainState, health: dict, batch: dict, rng: jax.Array):
         def objective(params):
             if bf16:  # compute in bf16; the cast is differentiated, so grads arrive in f32
                 params, batch_c = _cast_floats(params, jnp.bfloat16), _cast_floats(batch, jnp.bfloat16)
@@ -138,8 +187,25 @@ def _make_update(graphdef, loss_fn: LossFn, tx, lr_schedule, bf16: bool):
         params = optax.apply_updates(state.params, updates)
         out = {k: jnp.asarray(v, jnp.float32) for k, v in metrics.items()}
         out.update(loss=loss, grad_norm=optax.tree.norm(grads), lr=lr_schedule(state.step))
+        finite = jnp.all(jnp.stack([jnp.all(jnp.isfinite(v)) for v in out.values()]))
+        if nonfinite == "skip":  # drop the update; the step (and with it the data order) advances
+            params, opt_state, rest = jax.lax.cond(
+                finite, lambda: (params, opt_state, rest), lambda: (state.params, state.opt_state, state.rest)
+            )
+        ema, n = health["loss_ema"][index], health["ema_steps"][index]
+        mean = ema / (1.0 - LOSS_EMA_DECAY ** n.astype(jnp.float32))
+        spike = jnp.where(n > 0, loss / jnp.maximum(jnp.abs(mean), 1e-12), 1.0)
+        ema = jnp.where(finite, LOSS_EMA_DECAY * ema + (1.0 - LOSS_EMA_DECAY) * loss, ema)
+        nf_total = health["nonfinite_steps"] + (~finite).astype(jnp.int32)
+        health = {
+            "loss_ema": health["loss_ema"].at[index].set(ema),
+            "ema_steps": health["ema_steps"].at[index].add(finite.astype(jnp.int32)),
+            "nonfinite_steps": nf_total,
+        }
+        out.update(loss_spike=spike, nonfinite=(~finite).astype(jnp.float32),
+                   nonfinite_total=nf_total.astype(jnp.float32))
         new_state = TrainState(step=state.step + 1, params=params, opt_state=opt_state, rest=rest)
-        return new_state, out
+        return new_state, health, out
 
     return update
 
@@ -152,12 +218,21 @@ class MetricsLogger:
     def __init__(self, out_dir: str | None, start_step: int):
         self._file = None
         self._tb = None
+        self.last_row: dict = {}  # the last row kept on resume
         if out_dir is None or jax.process_index() != 0:
             return
         path = os.path.join(out_dir, "metrics.jsonl")
         if os.path.exists(path):
             with open(path) as f:
-                keep = [ln for ln in f if ln.strip() and json.loads(ln)["step"] <= start_step]
+                keep = []
+                for ln in f:
+                    try:
+                        row = json.loads(ln)
+                    except json.JSONDecodeError:  # a line cut short by a killed process
+                        continue
+                    if row.get("step", start_step + 1) <= start_step:
+                        keep.append(json.dumps(row) + "\n")
+                        self.last_row = row
             with open(path, "w") as f:
                 f.writelines(keep)
         self._file = open(path, "a")
@@ -182,6 +257,43 @@ class MetricsLogger:
             self._file.close()
         if self._tb is not None:
             self._tb.close()
+
+
+def _check_batch(batch: Any, step: int) -> None:
+    """Host-side check of one batch (the first of a run): a dict whose float leaves are finite."""
+    if not isinstance(batch, Mapping):
+        raise TypeError(f"get_batch({step}): expected a dict of arrays, got {type(batch).__name__}")
+    for key, value in batch.items():
+        if isinstance(value, jax.core.Tracer):
+            continue
+        arr = np.asarray(value) if not isinstance(value, jax.Array) else value
+        if arr.dtype != object and jnp.issubdtype(arr.dtype, jnp.floating):
+            finite = np.isfinite(np.asarray(arr))
+            if not finite.all():
+                idx = tuple(int(i) for i in np.argwhere(~finite)[0])
+                raise ValueError(
+                    f"get_batch({step})[{key!r}]: expected finite values, got {np.asarray(arr)[idx]} at index {idx}"
+                )
+
+
+def _nonfinite_message(step: int, name: str, host: dict[str, float]) -> str:
+    bad = [k for k in ("loss", "grad_norm") if not np.isfinite(host[k])]
+    bad += sorted(k for k, v in host.items() if k not in ("loss", "grad_norm") and not np.isfinite(v))
+    return (f"non-finite training metric at step {step + 1} (objective {name!r}): "
+            + ", ".join(f"{k}={host[k]}" for k in bad)
+            + " (TrainConfig.nonfinite='raise'; 'skip' drops such updates and counts them)")
+
+
+def _window_stats(window: list[dict]) -> dict[str, float]:
+    """Maxima and counts over the metric dicts of the steps since the last logged row."""
+    rows = jax.device_get(window)
+    spikes = [r["loss_spike"] for r in rows if np.isfinite(r["loss_spike"])]
+    norms = [r["grad_norm"] for r in rows if np.isfinite(r["grad_norm"])]
+    return {
+        "loss_spike_max": float(max(spikes)) if spikes else float("nan"),
+        "grad_norm_max": float(max(norms)) if norms else float("nan"),
+        "nonfinite_steps": float(sum(r["nonfinite"] for r in rows)),
+    }
 
 
 def _check_losses(losses: Mapping[str, LossFn]) -> None:
@@ -219,9 +331,16 @@ def fit(
     unless the run resumed from a checkpoint, in which case neither is touched).
     """
     _check_losses(losses)
+    if not isinstance(cfg, TrainConfig):
+        raise TypeError(f"cfg: expected TrainConfig, got {type(cfg).__name__}")
+    if not isinstance(model, nnx.Module):
+        raise TypeError(f"model: expected an nnx.Module, got {type(model).__name__}")
+    if not callable(schedule) or not callable(get_batch):
+        raise TypeError("schedule and get_batch: expected callables step -> name / step -> batch dict")
     graphdef, params, rest = nnx.split(model, nnx.Param, ...)
     tx = make_optimizer(cfg)
     lr_schedule = make_lr_schedule(cfg)
+    names = sorted(losses)
     state = TrainState(step=jnp.zeros((), jnp.int32), params=params, opt_state=tx.init(params), rest=rest)
     state_sharding = None
     if mesh is not None:
@@ -238,6 +357,7 @@ def fit(
         restored = ckpt.restore_latest(manager, state)
         if restored is not None:
             start, state = restored
+            log.info("resumed from step %d of %s", start, out_dir)
             if start > cfg.steps:
                 raise ValueError(
                     f"out_dir {out_dir!r} holds a checkpoint at step {start} beyond cfg.steps={cfg.steps}"
@@ -245,9 +365,9 @@ def fit(
 
     updates = {
         name: jax.jit(
-            _make_update(graphdef, fn, tx, lr_schedule, cfg.bf16),
-            donate_argnums=0,
-            out_shardings=None if mesh is None else (state_sharding, shd.replicated(mesh)),
+            _make_update(graphdef, fn, tx, lr_schedule, cfg.bf16, names.index(name), cfg.nonfinite),
+            donate_argnums=(0, 1),
+            out_shardings=None if mesh is None else (state_sharding, shd.replicated(mesh), shd.replicated(mesh)),
         )
         for name, fn in losses.items()
     }
@@ -255,22 +375,36 @@ def fit(
     sync_each_step = mesh is not None and mesh.size > 1 and mesh.devices.flat[0].platform == "cpu"
     base_key = jax.random.key(cfg.seed)
     logger = MetricsLogger(out_dir, start)
+    health = init_health(len(names), int(logger.last_row.get("nonfinite_total", 0)) if start else 0)
+    if mesh is not None:
+        health = jax.device_put(health, shd.replicated(mesh))
     history: list[dict] = []
     bar = tqdm(total=cfg.steps, initial=start, disable=not progress, dynamic_ncols=True)
     t_last, n_since = time.perf_counter(), 0
+    deadline = None if cfg.time_limit_s is None else t_last + cfg.time_limit_s
+    window: list[dict] = []  # device metric dicts since the last logged row (no host sync per step)
     try:
         for step in range(start, cfg.steps):
             name = schedule(step)
             if name not in updates:
                 raise KeyError(f"schedule({step}) returned {name!r}; expected one of {sorted(updates)}")
-            batch = shd.shard_batch(get_batch(step), mesh)
-            state, metrics = updates[name](state, batch, jax.random.fold_in(base_key, step))
+            raw = get_batch(step)
+            if step == start:
+                _check_batch(raw, step)
+            batch = shd.shard_batch(raw, mesh)
+            state, health, metrics = updates[name](state, health, batch, jax.random.fold_in(base_key, step))
             if sync_each_step:
                 metrics["loss"].block_until_ready()
+            if cfg.nonfinite == "raise" and float(metrics["nonfinite"]):
+                raise NonFiniteError(_nonfinite_message(step, name, {k: float(v) for k, v in jax.device_get(metrics).items()}))
+            window.append(metrics)
             n_since += 1
             done = step + 1
-            if done % cfg.log_every == 0 or done == cfg.steps:
+            out_of_time = deadline is not None and time.perf_counter() > deadline
+            if done % cfg.log_every == 0 or done == cfg.steps or out_of_time:
                 host = {k: float(v) for k, v in jax.device_get(metrics).items()}
+                host.update(_window_stats(window))
+                window = []
                 now = time.perf_counter()
                 row = {"step": done, "objective": name, **host, "steps_per_s": n_since / (now - t_last)}
                 t_last, n_since = now, 0
@@ -278,8 +412,12 @@ def fit(
                 logger.log(row)
                 bar.set_postfix(loss=f"{row['loss']:.4g}", obj=name, sps=f"{row['steps_per_s']:.2f}")
             bar.update(1)
-            if manager is not None and (done % cfg.ckpt_every == 0 or done == cfg.steps):
+            if manager is not None and (done % cfg.ckpt_every == 0 or done == cfg.steps or out_of_time):
                 ckpt.save_state(manager, done, state)
+            if out_of_time:
+                print(f"fit: time limit {cfg.time_limit_s:.0f} s reached, stopped after step {done} of {cfg.steps}",
+                      flush=True)
+                break
     finally:
         bar.close()
         logger.close()
@@ -301,14 +439,18 @@ def abstract_param_count(make_model: Callable[[], nnx.Module]) -> int:
 
 __all__ = [
     "END_LR_FRACTION",
+    "LOSS_EMA_DECAY",
     "LossFn",
     "MetricsLogger",
+    "NONFINITE_POLICIES",
+    "NonFiniteError",
     "PRESETS",
     "TrainConfig",
     "TrainState",
     "abstract_param_count",
     "count_params",
     "fit",
+    "init_health",
     "make_lr_schedule",
     "make_optimizer",
 ]
