@@ -36,8 +36,17 @@ class Args:
     policy_steps: int | None = None
     value_steps: int | None = None
     world_model_steps: int | None = None
-    check_trials: int = 64  # per method, heldout_ood, for the first policy vs full comparison
+    check_trials: int = 64  # per method, heldout_ood, for the first policy vs full comparison; 0 skips it
+    # Wall budget (s) of the whole build: after data generation, what is left (minus
+    # ``reserve_s`` for bundling) is shared among the components by ``TRAIN_SHARE``; a component
+    # that reaches its share stops early and saves (TrainConfig.time_limit_s). None: no limit.
+    budget_s: float | None = None
+    reserve_s: float = 25.0
     compact: bool = True  # store bundle parameters in bfloat16
+
+
+# Shares of the training time when a budget is set (about what each took on one H100).
+TRAIN_SHARE = {"tokenizer": 0.08, "policy": 0.32, "value": 0.2, "world-model": 0.4}
 
 
 def main(args: Args) -> None:
@@ -69,11 +78,18 @@ def main(args: Args) -> None:
     out = args.out
     steps = {"tokenizer": args.tokenizer_steps, "policy": args.policy_steps, "value": args.value_steps,
              "world-model": args.world_model_steps}
-    for component, ds in (("tokenizer", world), ("policy", dirs["policy"]), ("value", world), ("world-model", world)):
+    order = (("tokenizer", world), ("policy", dirs["policy"]), ("value", world), ("world-model", world))
+    for i, (component, ds) in enumerate(order):
         t0 = time.time()
-        history = train_component(component, args.preset, ds, out, steps=steps[component], seed=args.seed)
+        limit = None
+        if args.budget_s is not None:
+            left = args.budget_s - args.reserve_s - (t0 - t_start)
+            limit = max(left, 10.0) * TRAIN_SHARE[component] / sum(TRAIN_SHARE[c] for c, _ in order[i:])
+        history = train_component(component, args.preset, ds, out, steps=steps[component], seed=args.seed,
+                                  time_limit_s=limit)
         last = history[-1] if history else {}
-        rows.append({"stage": f"train {component}", "steps": last.get("step"), "loss": last.get("loss"),
+        rows.append({"stage": f"train {component}", "steps": last.get("step"), "time_limit_s": limit,
+                     "loss": last.get("loss"),
                      "steps_per_s": last.get("steps_per_s"), "wall_s": time.time() - t0,
                      **({"psnr_train": last["psnr"]} if "psnr" in last else {})})
         print(rows[-1], flush=True)

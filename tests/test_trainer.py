@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
 import subprocess
@@ -221,3 +222,20 @@ def test_data_parallel_8_devices_matches_1():
     res = json.loads(line[len("RESULT") :])
     np.testing.assert_allclose(res["8"]["flat"], res["1"]["flat"], rtol=1e-4, atol=1e-5)
     assert res["8"]["loss"] < 0.5
+
+
+def test_time_limit_stops_early_saves_and_resumes(tmp_path):
+    import time as time_lib
+
+    def slow_batch(step):
+        time_lib.sleep(0.05)
+        return get_batch(step)
+
+    cfg = dataclasses.replace(CFG, time_limit_s=0.2)
+    _, hist = fit(Tiny(nnx.Rngs(0)), {"mse": mse}, lambda s: "mse", slow_batch, cfg, str(tmp_path), progress=False)
+    stopped = hist[-1]["step"]
+    assert 1 <= stopped < CFG.steps
+    _, hist2 = fit(Tiny(nnx.Rngs(0)), {"mse": mse}, lambda s: "mse", get_batch, CFG, str(tmp_path), progress=False)
+    assert hist2[0]["step"] > stopped and hist2[-1]["step"] == CFG.steps
+    with pytest.raises(ValueError, match="time_limit_s"):
+        dataclasses.replace(CFG, time_limit_s=0.0)

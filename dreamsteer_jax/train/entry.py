@@ -28,9 +28,10 @@ from dreamsteer_jax.train import trainer
 COMPONENT_DIRS = {"tokenizer": "tokenizer", "world-model": "world_model", "policy": "policy", "value": "value"}
 
 
-def _train_cfg(cfg: Config, component: str, steps: int | None, batch_size: int | None, seed: int) -> trainer.TrainConfig:
+def _train_cfg(cfg: Config, component: str, steps: int | None, batch_size: int | None, seed: int,
+               time_limit_s: float | None = None) -> trainer.TrainConfig:
     tc = getattr(cfg.train, COMPONENT_DIRS[component])
-    overrides = {"seed": seed}
+    overrides = {"seed": seed, "time_limit_s": time_limit_s}
     if steps is not None:
         overrides["steps"] = steps
     if batch_size is not None:
@@ -50,14 +51,15 @@ def _tokenizer_params(cfg: Config, path: str | None, out: str):
 
 def train_component(component: str, preset: str, data: Sequence[str], out: str, steps: int | None = None,
                     batch_size: int | None = None, tokenizer: str | None = None, seed: int = 0,
-                    progress: bool = True) -> list[dict]:
-    """Trains ``component`` on ``data`` into ``out/<component>``; returns the logged metrics."""
+                    progress: bool = True, time_limit_s: float | None = None) -> list[dict]:
+    """Trains ``component`` on ``data`` into ``out/<component>``; returns the logged metrics.
+    ``time_limit_s``: stop early (and save) after this much training wall time."""
     if component not in COMPONENT_DIRS:
         raise KeyError(f"component {component!r} unknown; valid: {sorted(COMPONENT_DIRS)}")
     if not data:
         raise ValueError("train: no --data folders given")
     cfg = get_config(preset)
-    tc = _train_cfg(cfg, component, steps, batch_size, seed)
+    tc = _train_cfg(cfg, component, steps, batch_size, seed, time_limit_s)
     workers = max(1, min(8, (os.cpu_count() or 2) - 1))
     batches = lambda loader: Prefetcher(loader.batch, workers=workers)  # noqa: E731  (same batches, built ahead)
     run_dir = os.path.join(out, "runs", COMPONENT_DIRS[component])
