@@ -86,8 +86,6 @@ def main(args: Args) -> None:
                "tokenizer_psnr_db_heldout": float(np.mean(psnrs)), "states": n_states, "candidates": c}
     write_results("wm_quality", rows, summary, meta("wm_quality"), args.results,
                   columns=["method", "metric", "step", "value", "std", "n"])
-    _plot(rows, f"{args.results}/wm_quality.png")
-    _video(res, args.videos, f"{args.results}/wm_rollouts.gif")
 
     # --- value: against the true progress gain, on true frames
     groups = np.repeat(np.arange(n_states), c)
@@ -114,6 +112,11 @@ def main(args: Args) -> None:
                                             "paper_pearson": 0.66}, meta("wm_consistency"), args.results)
     for rr in (summary, vrows, crows):
         print(rr, flush=True)
+    try:  # pictures last: every figure above is already written if a plotting package is missing
+        _plot(rows, f"{args.results}/wm_quality.png")
+        _video(res, args.videos, f"{args.results}/wm_rollouts.gif")
+    except ImportError as e:
+        print(f"skipped the plot / video: {e}", flush=True)
 
 
 def selection_rows(res) -> list[dict]:
