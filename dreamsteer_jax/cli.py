@@ -79,7 +79,30 @@ def eval(method: Method = "full", task: str = "heldout_ood", trials: int = 16, p
         print_rate_table(f"{method} on {task} ({trials} trials, preset {preset})", result)
 
 
-COMMANDS = {"demo": demo, "expert": expert, "generate": generate, "train": train, "eval": eval}
+def import_data(src: str, out: str, image_size: int = 32, views: tuple[str, ...] = (),
+                joint_pos: Optional[str] = "observation.state:0:7", gripper: Optional[str] = "observation.state:7:8",
+                gripper_kind: Literal["closure", "width"] = "closure", ee_pos: Optional[str] = None,
+                ee_quat: Optional[str] = None, target_hz: float = 10.0, episodes: Optional[tuple[int, ...]] = None,
+                kind: str = "noisy_expert", fk: bool = True) -> None:
+    """Converts a LeRobot v2 dataset folder ``src`` into a dataset folder ``out`` for
+    ``dreamsteer train`` (docs/adapters.md). ``views``: ``left=observation.images.top ...``;
+    columns as ``key`` or ``key:start:stop``."""
+    from dreamsteer_jax.data.lerobot import FieldMap, convert_lerobot, parse_source
+
+    pairs = [v.split("=", 1) for v in views]
+    if any(len(p) != 2 for p in pairs):
+        raise SystemExit(f"--views: expected VIEW=IMAGE_KEY entries, got {list(views)}")
+    src_of = lambda spec: None if spec in (None, "", "none") else parse_source(spec)  # noqa: E731
+    fm = FieldMap(views=dict(pairs), joint_pos=src_of(joint_pos), gripper=src_of(gripper), gripper_kind=gripper_kind,
+                  ee_pos=src_of(ee_pos), ee_quat=src_of(ee_quat))
+    manifest = convert_lerobot(src, out, fm, image_size=image_size, episodes=episodes, kind=kind, fk=fk,
+                               target_hz=target_hz, progress=True)
+    print(f"wrote {manifest['episodes']} episodes in {len(manifest['shards'])} shards to {out} "
+          f"(defaults used: {', '.join(manifest['config'].get('defaults', [])) or 'none'})")
+
+
+COMMANDS = {"demo": demo, "expert": expert, "generate": generate, "train": train, "eval": eval,
+            "import-data": import_data}
 
 
 def _enable_compile_cache() -> None:
