@@ -375,7 +375,7 @@ def test_interpolation_matches_torch():
         sized = F.interpolate(grid_in, size=(grid, grid), mode="bicubic", align_corners=False)
         for offset, want in ((0.1, official), (0.0, sized)):
             want = want.permute(0, 2, 3, 1).reshape(-1, 8).numpy()
-            np.testing.assert_allclose(dino.interpolate_pos_embed(pos, grid, offset)[1:], want, atol=1e-5)
+            np.testing.assert_allclose(dino.interpolate_pos_embed(pos, grid, offset)[1:], want, atol=5e-5)  # torch: float32
 
 
 @pytest.mark.skipif(not HAVE_TORCH, reason="needs torch")

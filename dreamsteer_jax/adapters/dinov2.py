@@ -445,7 +445,8 @@ class DinoV2(nnx.Module):
         self.patch_w = init((p * p * 3, d))
         self.patch_b = var(jnp.zeros((d,), dt))
         self.cls_token = init((d,), 1e-6)
-        self.register_tokens = var(jnp.zeros((cfg.num_registers, d), dt))
+        # absent without registers (orbax refuses zero-size arrays)
+        self.register_tokens = var(jnp.zeros((cfg.num_registers, d), dt)) if cfg.num_registers else None
         self.mask_token = var(jnp.zeros((d,), dt))
         self.pos_embed = init((1 + cfg.num_patches, d))
         ffn_in, ffn_out = (h, h) if cfg.ffn == "mlp" else (2 * h, h)
