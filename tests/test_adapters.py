@@ -113,7 +113,20 @@ def _torch_cubic_weights(t: float, a: float = -0.75) -> list[float]:
     return [c2(t + 1), c1(t), c1(1 - t), c2(2 - t)]
 
 
-def ref_interpolate(pos: np.ndarray, grid: int, offset: float) -> np.ndarray:
+def _aa_taps(center: float, scale: float, n_in: int) -> tuple[int, list[float]]:
+    """torch's antialiased bicubic taps for one output coordinate (A = -0.5, normalised)."""
+    support, inv = (2.0 * scale, 1.0 / scale) if scale >= 1 else (2.0, 1.0)
+    lo, hi = max(int(center - support + 0.5), 0), min(int(center + support + 0.5), n_in)
+
+    def k(x, a=-0.5):
+        x = abs(x)
+        return ((a + 2) * x - (a + 3)) * x * x + 1 if x < 1 else ((((x - 5) * x + 8) * x - 4) * a if x < 2 else 0.0)
+
+    w = [k((j - center + 0.5) * inv) for j in range(lo, hi)]
+    return lo, [v / sum(w) for v in w]
+
+
+def ref_interpolate(pos: np.ndarray, grid: int, offset: float, antialias: bool = False) -> np.ndarray:
     """Direct 2-D bicubic resampling of the patch part of [1 + M*M, D], pixel by pixel."""
     m = math.isqrt(pos.shape[0] - 1)
     if m == grid:
@@ -123,6 +136,12 @@ def ref_interpolate(pos: np.ndarray, grid: int, offset: float) -> np.ndarray:
     out = np.zeros((grid, grid, src.shape[-1]))
     for oy in range(grid):
         for ox in range(grid):
+            if antialias:
+                (y0, wy), (x0, wx) = _aa_taps(scale * (oy + 0.5), scale, m), _aa_taps(scale * (ox + 0.5), scale, m)
+                for a, wa in enumerate(wy):
+                    for b, wb in enumerate(wx):
+                        out[oy, ox] += wa * wb * src[y0 + a, x0 + b]
+                continue
             sy, sx = (oy + 0.5) * scale - 0.5, (ox + 0.5) * scale - 0.5
             iy, ix = math.floor(sy), math.floor(sx)
             wy, wx = _torch_cubic_weights(sy - iy), _torch_cubic_weights(sx - ix)
@@ -134,8 +153,9 @@ def ref_interpolate(pos: np.ndarray, grid: int, offset: float) -> np.ndarray:
     return np.concatenate([pos[:1], out.reshape(grid * grid, -1)])
 
 
-def ref_forward(sd: dict, image: np.ndarray, num_heads: int, offset: float = 0.1, eps: float = 1e-6) -> dict:
-    """The official inference path in float64 numpy, from the torch-layout weights."""
+def ref_forward(sd: dict, image: np.ndarray, num_heads: int, eps: float = 1e-6) -> dict:
+    """The official inference path in float64 numpy, from the torch-layout weights (position
+    embeddings resized as the official hub does: offset 0.1, or antialiased for _reg models)."""
     sd = {k: np.asarray(v, np.float64) for k, v in sd.items()}
     x = image.astype(np.float64) / 255.0
     x = (x - np.array(dino.IMAGENET_MEAN)) / np.array(dino.IMAGENET_STD)
@@ -147,7 +167,8 @@ def ref_forward(sd: dict, image: np.ndarray, num_heads: int, offset: float = 0.1
         np.tensordot(w, chw[:, gy * p : (gy + 1) * p, gx * p : (gx + 1) * p], axes=([1, 2, 3], [0, 1, 2])) + b
         for gy in range(g) for gx in range(g)
     ])
-    pos = ref_interpolate(sd["pos_embed"][0], g, offset)
+    reg = "register_tokens" in sd
+    pos = ref_interpolate(sd["pos_embed"][0], g, 0.0 if reg else 0.1, antialias=reg)
     h = np.concatenate([sd["cls_token"][0], tokens]) + pos
     regs = sd["register_tokens"][0] if "register_tokens" in sd else np.zeros((0, d))
     h = np.concatenate([h[:1], regs, h[1:]])
@@ -212,10 +233,11 @@ def img_for(model: dino.DinoV2) -> np.ndarray:
     "variant, image_size",
     [
         (dict(), 16),  # the checkpoint's own grid: no interpolation
-        (dict(num_registers=2), 24),  # registers + position embeddings interpolated 4 -> 6
+        (dict(num_registers=2), 24),  # registers + position embeddings interpolated 4 -> 6 (antialiased)
+        (dict(num_registers=1), 8),  # ... and 4 -> 2 (antialiased downsampling)
         (dict(ffn="swiglu", ffn_hidden=48, layerscale=False), 12),  # SwiGLU, no LayerScale, 4 -> 3
     ],
-    ids=["plain", "registers-interp", "swiglu-noLS"],
+    ids=["plain", "registers-up", "registers-down", "swiglu-noLS"],
 )
 def test_dinov2_matches_numpy_reference(tmp_path, forward_fn, variant, image_size):
     cfg = dino.DinoV2Config(**{**SMALL, **variant}, image_size=16)
@@ -238,12 +260,14 @@ def test_dinov2_matches_numpy_reference(tmp_path, forward_fn, variant, image_siz
 def test_interpolation_matrix_vs_direct():
     rng = np.random.default_rng(1)
     pos = rng.standard_normal((1 + 7 * 7, 3)).astype(np.float32)
-    for grid, offset in ((5, 0.1), (11, 0.1), (16, 0.0), (3, 0.0)):
-        np.testing.assert_allclose(dino.interpolate_pos_embed(pos, grid, offset), ref_interpolate(pos, grid, offset),
-                                   atol=1e-5)
+    for grid, offset, aa in ((5, 0.1, False), (11, 0.1, False), (16, 0.0, False), (3, 0.0, False),
+                             (3, 0.0, True), (5, 0.0, True), (12, 0.0, True), (4, 0.1, True)):
+        np.testing.assert_allclose(dino.interpolate_pos_embed(pos, grid, offset, aa), ref_interpolate(pos, grid, offset, aa),
+                                   atol=1e-5, err_msg=f"{grid} {offset} {aa}")
     np.testing.assert_array_equal(dino.interpolate_pos_embed(pos[None], 7), pos)
     const = np.ones((1 + 16, 2), np.float32)  # partition of unity: constants stay constant
     np.testing.assert_allclose(dino.interpolate_pos_embed(const, 9), 1.0, atol=1e-6)
+    np.testing.assert_allclose(dino.interpolate_pos_embed(const, 2, 0.0, True), 1.0, atol=1e-6)
 
 
 def test_dinov2_state_dict_errors(tmp_path):
@@ -341,26 +365,37 @@ def test_encoder_contract_and_frozen_decoder():
 
 
 @pytest.mark.skipif(not HAVE_HF, reason="needs torch + transformers (optional [adapters] extra)")
-def test_dinov2_matches_transformers():
+@pytest.mark.parametrize("registers, size", [(0, 16), (0, 24), (2, 24), (2, 12)])
+def test_dinov2_matches_transformers(registers, size):
+    """Random-weight Hugging Face Dinov2Model / Dinov2WithRegistersModel: their key layout and
+    their position-embedding interpolation (grid 4 -> size / 4)."""
     import torch
-    from transformers import Dinov2Config, Dinov2Model
+    import transformers
 
     torch.manual_seed(0)
-    hcfg = Dinov2Config(hidden_size=32, num_hidden_layers=2, num_attention_heads=4, intermediate_size=64,
-                        patch_size=4, image_size=16, layerscale_value=1.0, hidden_act="gelu")
-    ref = Dinov2Model(hcfg).eval()
+    kw = dict(hidden_size=32, num_hidden_layers=2, num_attention_heads=4, mlp_ratio=2, patch_size=4, image_size=16,
+              layerscale_value=1.0, hidden_act="gelu")
+    if registers:
+        hcfg = transformers.Dinov2WithRegistersConfig(num_register_tokens=registers, **kw)
+        ref = transformers.Dinov2WithRegistersModel(hcfg)
+    else:
+        ref = transformers.Dinov2Model(transformers.Dinov2Config(**kw))
+    ref = ref.eval()
     with torch.no_grad():  # random everything (the default init leaves LayerScale and norms at 1)
         for p in ref.parameters():
             p.copy_(0.2 * torch.randn_like(p) + (1.0 if p.ndim == 1 and p.shape[0] == 32 else 0.0))
     sd = {k: v.numpy() for k, v in ref.state_dict().items()}
-    model = dino.load_dinov2(sd, image_size=16, num_heads=4)
-    img = np.random.default_rng(3).integers(0, 256, (16, 16, 3), dtype=np.uint8)
+    # HF's plain Dinov2Model resizes with size= (offset 0); its register model as the official hub does
+    model = dino.load_dinov2(sd, image_size=size, num_heads=4, **({} if registers else {"interpolate_offset": 0.0}))
+    assert model.cfg.num_registers == registers and model.cfg.ffn_hidden == 64
+    img = np.random.default_rng(3).integers(0, 256, (size, size, 3), dtype=np.uint8)
     pix = ((img / 255.0 - np.array(dino.IMAGENET_MEAN)) / np.array(dino.IMAGENET_STD)).astype(np.float32)
     with torch.no_grad():
         out = ref(pixel_values=torch.from_numpy(pix.transpose(2, 0, 1)[None])).last_hidden_state[0].numpy()
     got = model.features(model.preprocess(jnp.asarray(img)))
     np.testing.assert_allclose(np.asarray(got["cls"]), out[0], atol=1e-4, rtol=1e-4)
-    np.testing.assert_allclose(np.asarray(got["patches"]), out[1:], atol=1e-4, rtol=1e-4)
+    np.testing.assert_allclose(np.asarray(got["registers"]), out[1 : 1 + registers], atol=1e-4, rtol=1e-4)
+    np.testing.assert_allclose(np.asarray(got["patches"]), out[1 + registers :], atol=1e-4, rtol=1e-4)
 
 
 @pytest.mark.skipif(not HAVE_TORCH, reason="needs torch")
@@ -373,9 +408,11 @@ def test_interpolation_matches_torch():
     for grid in (16, 20, 64):
         official = F.interpolate(grid_in, scale_factor=((grid + 0.1) / 37, (grid + 0.1) / 37), mode="bicubic")
         sized = F.interpolate(grid_in, size=(grid, grid), mode="bicubic", align_corners=False)
-        for offset, want in ((0.1, official), (0.0, sized)):
+        aa = F.interpolate(grid_in, size=(grid, grid), mode="bicubic", align_corners=False, antialias=True)
+        for offset, antialias, want in ((0.1, False, official), (0.0, False, sized), (0.0, True, aa)):
             want = want.permute(0, 2, 3, 1).reshape(-1, 8).numpy()
-            np.testing.assert_allclose(dino.interpolate_pos_embed(pos, grid, offset)[1:], want, atol=5e-5)  # torch: float32
+            got = dino.interpolate_pos_embed(pos, grid, offset, antialias)[1:]
+            np.testing.assert_allclose(got, want, atol=5e-5, err_msg=f"{grid} {offset} {antialias}")  # torch: float32
 
 
 @pytest.mark.skipif(not HAVE_TORCH, reason="needs torch")

@@ -24,8 +24,11 @@ Checkpoint key layouts accepted by ``load_dinov2`` / ``canonical_state_dict``:
 
 Position-embedding interpolation follows the official code: none when the grids match;
 otherwise torch's bicubic (A = -0.75, align_corners=False, border-clamped) with
-``scale_factor = (grid + interpolate_offset) / M`` (the official 0.1 offset; ``0`` gives the
-``size=`` variant that Hugging Face uses). It runs once, in numpy, when the weights are loaded.
+``scale_factor = (grid + interpolate_offset) / M`` (the official 0.1 offset for the plain
+models; ``0`` gives the ``size=`` variant that Hugging Face's ``Dinov2Model`` uses), or, for the
+register models (official hub and Hugging Face ``Dinov2WithRegistersModel``), torch's
+antialiased bicubic with ``size=`` (``interpolate_antialias=True, interpolate_offset=0``, the
+default when the checkpoint has ``register_tokens``). It runs once, in numpy, at load time.
 
 ``DinoV2Encoder`` fills the visual tokenizer's encoder contract (``images[V, h, w, 3]`` uint8 ->
 ``z[V, P, Dx]`` with P = (image_size / patch)^2, Dx = embed_dim); ``DinoV2Tokenizer`` pairs the
@@ -70,6 +73,10 @@ ARCHS: dict[str, tuple[int, int, int, str, int]] = {
 }
 
 
+# How the official hub builds the register models' position-embedding interpolation.
+_REG_INTERP = dict(interpolate_offset=0.0, interpolate_antialias=True)
+
+
 class StateDictError(ValueError):
     """A checkpoint that does not fit the architecture: the message names every missing,
     unexpected or mis-shaped key with the expected and actual shapes."""
@@ -105,7 +112,8 @@ class DinoV2Config:
     ffn_bias: bool = True
     pos_grid: int = 37
     image_size: int = 224
-    interpolate_offset: float = 0.1
+    interpolate_offset: float = 0.1  # official: 0.1 for the plain models, 0.0 for the _reg ones
+    interpolate_antialias: bool = False  # official: True for the _reg models
     eps: float = 1e-6
     normalize: bool = True  # ImageNet mean/std on the [0, 1] pixels
     dtype: str = "float32"  # weights and activations (LayerNorm and softmax in float32)
@@ -136,7 +144,8 @@ class DinoV2Config:
             raise KeyError(f"DinoV2Config.named: unknown arch {arch!r}; known: {sorted(ARCHS)}")
         d, depth, heads, ffn, reg = ARCHS[arch]
         hidden = swiglu_hidden(4 * d) if ffn == "swiglu" else 4 * d
-        base = dict(embed_dim=d, depth=depth, num_heads=heads, ffn=ffn, ffn_hidden=hidden, num_registers=reg)
+        base = dict(embed_dim=d, depth=depth, num_heads=heads, ffn=ffn, ffn_hidden=hidden, num_registers=reg,
+                    **(_REG_INTERP if reg else {}))
         return cls(**{**base, **overrides})
 
     @property
@@ -358,6 +367,7 @@ def infer_config(sd: Mapping[str, np.ndarray], **overrides) -> DinoV2Config:
         inferred["pos_grid"] = m
     if "register_tokens" in sd:
         inferred["num_registers"] = int(np.shape(sd["register_tokens"])[-2])
+        inferred.update(_REG_INTERP)
     if "blocks.0.mlp.w12.weight" in sd:
         inferred["ffn"] = "swiglu"
         inferred["ffn_hidden"] = int(np.shape(sd["blocks.0.mlp.w12.weight"])[0]) // 2
@@ -396,10 +406,29 @@ def bicubic_matrix(n_in: int, n_out: int, coord_scale: float, a: float = -0.75) 
     return w
 
 
-def interpolate_pos_embed(pos_embed: np.ndarray, grid: int, offset: float = 0.1) -> np.ndarray:
+def antialias_bicubic_matrix(n_in: int, n_out: int, coord_scale: float, a: float = -0.5) -> np.ndarray:
+    """[n_out, n_in] weights of torch's ``antialias=True`` bicubic resampling: the cubic kernel
+    (A = -0.5) widened by ``coord_scale`` when downsampling, taps clipped to the input and the
+    weights renormalised (PIL-style)."""
+    support = 2.0 * coord_scale if coord_scale >= 1.0 else 2.0
+    inv = 1.0 / coord_scale if coord_scale >= 1.0 else 1.0
+    w = np.zeros((n_out, n_in), np.float64)
+    for i in range(n_out):
+        center = coord_scale * (i + 0.5)
+        lo = max(int(center - support + 0.5), 0)
+        hi = min(int(center + support + 0.5), n_in)
+        taps = _cubic((np.arange(lo, hi) - center + 0.5) * inv, a)
+        total = taps.sum()
+        w[i, lo:hi] = taps / total if total != 0 else taps
+    return w
+
+
+def interpolate_pos_embed(pos_embed: np.ndarray, grid: int, offset: float = 0.1, antialias: bool = False) -> np.ndarray:
     """[1, 1 + M*M, D] (or [1 + M*M, D]) -> [1 + grid*grid, D]: the cls entry kept, the M x M
-    patch grid resampled bicubically (official DINOv2: ``scale_factor = (grid + offset) / M``;
-    ``offset=0``: ``size=(grid, grid)``). Identity when grid == M."""
+    patch grid resampled bicubically as the official DINOv2 code does with torch
+    (``scale_factor = (grid + offset) / M``; ``offset=0``: ``size=(grid, grid)``;
+    ``antialias``: torch's antialiased bicubic, which the register models use). Identity when
+    grid == M."""
     pos = np.asarray(pos_embed, np.float32)
     pos = pos.reshape(-1, pos.shape[-1])
     n, d = pos.shape[0] - 1, pos.shape[1]
@@ -409,7 +438,7 @@ def interpolate_pos_embed(pos_embed: np.ndarray, grid: int, offset: float = 0.1)
     if grid == m:
         return pos
     coord_scale = m / (grid + offset) if offset else m / grid
-    wm = bicubic_matrix(m, grid, coord_scale)
+    wm = (antialias_bicubic_matrix if antialias else bicubic_matrix)(m, grid, coord_scale)
     patches = pos[1:].reshape(m, m, d).astype(np.float64)
     out = np.einsum("ai,ijd,bj->abd", wm, patches, wm).reshape(grid * grid, d)
     return np.concatenate([pos[:1], out.astype(np.float32)], axis=0)
@@ -489,7 +518,8 @@ class DinoV2(nnx.Module):
         put(self.mask_token, f32("mask_token").reshape(-1))
         if cfg.num_registers:
             put(self.register_tokens, f32("register_tokens").reshape(cfg.num_registers, -1))
-        put(self.pos_embed, interpolate_pos_embed(f32("pos_embed"), cfg.grid, cfg.interpolate_offset))
+        put(self.pos_embed, interpolate_pos_embed(f32("pos_embed"), cfg.grid, cfg.interpolate_offset,
+                                                  cfg.interpolate_antialias))
         put(self.norm_scale, f32("norm.weight"))
         put(self.norm_bias, f32("norm.bias"))
 
@@ -750,6 +780,7 @@ __all__ = [
     "DinoV2TokenizerNet",
     "Frozen",
     "StateDictError",
+    "antialias_bicubic_matrix",
     "bicubic_matrix",
     "canonical_state_dict",
     "check_state_dict",
