@@ -276,22 +276,26 @@ def test_dinov2_state_dict_errors(tmp_path):
     bad = dict(sd)
     del bad["blocks.1.attn.proj.weight"]
     with pytest.raises(dino.StateDictError, match=r"missing keys \(1\): blocks\.1\.attn\.proj\.weight \(expected shape \(32, 32\)\)"):
-        dino.load_dinov2(bad, image_size=16)
+        dino.load_dinov2(bad, image_size=16, num_heads=4)
     bad = dict(sd, **{"head.weight": np.zeros((10, 32), np.float32)})
     with pytest.raises(dino.StateDictError, match=r"unexpected keys \(1\): head\.weight \(shape \(10, 32\)\)"):
-        dino.load_dinov2(bad, image_size=16)
+        dino.load_dinov2(bad, image_size=16, num_heads=4)
     with pytest.warns(UserWarning, match="ignoring 1 unexpected keys"):
-        dino.load_dinov2(bad, image_size=16, strict=False)
+        dino.load_dinov2(bad, image_size=16, num_heads=4, strict=False)
     bad = dict(sd, **{"blocks.0.mlp.fc2.weight": np.zeros((32, 65), np.float32)})
     with pytest.raises(dino.StateDictError, match=r"shape mismatch for blocks\.0\.mlp\.fc2\.weight: expected \(32, 64\), got \(32, 65\)"):
-        dino.load_dinov2(bad, image_size=16)
+        dino.load_dinov2(bad, image_size=16, num_heads=4)
     # an explicit architecture checks the checkpoint against it
     with pytest.raises(dino.StateDictError, match=r"shape mismatch for patch_embed\.proj\.weight: expected \(64, 3, 4, 4\)"):
         dino.load_dinov2(sd, cfg=dino.DinoV2Config(**{**SMALL, "embed_dim": 64}, image_size=16))
     with pytest.raises(dino.StateDictError, match="missing key patch_embed.proj.weight"):
         dino.load_dinov2({"foo": np.zeros(3)})
+    with pytest.warns(UserWarning, match="assuming num_heads=1"):
+        assert dino.infer_config(sd).num_heads == 1
+    np.savez(tmp_path / "w.npz", **sd)
+    assert dino.infer_config(dino.read_state_dict(tmp_path / "w.npz"), num_heads=4) == dino.infer_config(sd, num_heads=4)
     with pytest.raises(ValueError, match="multiple of patch_size=4"):
-        dino.load_dinov2(sd, image_size=18)
+        dino.load_dinov2(sd, image_size=18, num_heads=4)
     with pytest.raises(FileNotFoundError, match="no file at"):
         dino.read_state_dict(tmp_path / "nope.safetensors")
     (tmp_path / "w.onnx").write_bytes(b"")
@@ -342,7 +346,7 @@ def test_encoder_contract_and_frozen_decoder():
     from dreamsteer_jax.models.vision import check_latents
 
     cfg = dino.DinoV2Config(**SMALL, image_size=16)
-    model = dino.load_dinov2(random_state_dict(cfg), image_size=16)
+    model = dino.load_dinov2(random_state_dict(cfg), image_size=16, num_heads=4)
     enc = dino.DinoV2Encoder(model, input_size=32, num_views=3)  # 32 px images resized to 16
     net = dino.DinoV2TokenizerNet(enc, width=16, stem_width=8, blocks=1, rng=0)
     vcfg = net.cfg

@@ -378,6 +378,9 @@ def infer_config(sd: Mapping[str, np.ndarray], **overrides) -> DinoV2Config:
     inferred["layerscale"] = "blocks.0.ls1.gamma" in sd
     inferred["qkv_bias"] = "blocks.0.attn.qkv.bias" in sd
     inferred["proj_bias"] = "blocks.0.attn.proj.bias" in sd
+    if "num_heads" not in overrides and d not in {a[0] for a in ARCHS.values()}:
+        warnings.warn(f"DINOv2 state_dict: embed_dim={d} is not a released size and num_heads is not stored in "
+                      f"the weights; assuming num_heads={inferred['num_heads']} (pass num_heads=...)", stacklevel=3)
     return DinoV2Config(**{**inferred, **overrides})
 
 
