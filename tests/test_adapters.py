@@ -153,12 +153,17 @@ def ref_interpolate(pos: np.ndarray, grid: int, offset: float, antialias: bool =
     return np.concatenate([pos[:1], out.reshape(grid * grid, -1)])
 
 
-def ref_forward(sd: dict, image: np.ndarray, num_heads: int, eps: float = 1e-6) -> dict:
+def ref_forward(sd: dict, image: np.ndarray, num_heads: int, eps: float = 1e-6, pixels: np.ndarray | None = None) -> dict:
     """The official inference path in float64 numpy, from the torch-layout weights (position
-    embeddings resized as the official hub does: offset 0.1, or antialiased for _reg models)."""
+    embeddings resized as the official hub does: offset 0.1, or antialiased for _reg models).
+    ``pixels``: an already normalised float image instead of ``image``."""
     sd = {k: np.asarray(v, np.float64) for k, v in sd.items()}
-    x = image.astype(np.float64) / 255.0
-    x = (x - np.array(dino.IMAGENET_MEAN)) / np.array(dino.IMAGENET_STD)
+    if pixels is None:
+        x = image.astype(np.float64) / 255.0
+        x = (x - np.array(dino.IMAGENET_MEAN)) / np.array(dino.IMAGENET_STD)
+    else:
+        x = np.asarray(pixels, np.float64)
+        image = x
     chw = x.transpose(2, 0, 1)
     w, b = sd["patch_embed.proj.weight"], sd["patch_embed.proj.bias"]
     d, p = w.shape[0], w.shape[2]
@@ -234,10 +239,9 @@ def img_for(model: dino.DinoV2) -> np.ndarray:
     [
         (dict(), 16),  # the checkpoint's own grid: no interpolation
         (dict(num_registers=2), 24),  # registers + position embeddings interpolated 4 -> 6 (antialiased)
-        (dict(num_registers=1), 8),  # ... and 4 -> 2 (antialiased downsampling)
-        (dict(ffn="swiglu", ffn_hidden=48, layerscale=False), 12),  # SwiGLU, no LayerScale, 4 -> 3
+        (dict(ffn="swiglu", ffn_hidden=48, layerscale=False, num_registers=1), 12),  # SwiGLU, no LayerScale, 4 -> 3
     ],
-    ids=["plain", "registers-up", "registers-down", "swiglu-noLS"],
+    ids=["plain", "registers-up", "swiglu-noLS-down"],
 )
 def test_dinov2_matches_numpy_reference(tmp_path, forward_fn, variant, image_size):
     cfg = dino.DinoV2Config(**{**SMALL, **variant}, image_size=16)
@@ -346,9 +350,11 @@ def test_encoder_contract_and_frozen_decoder():
     from dreamsteer_jax.models.vision import check_latents
 
     cfg = dino.DinoV2Config(**SMALL, image_size=16)
-    model = dino.load_dinov2(random_state_dict(cfg), image_size=16, num_heads=4)
+    sd = random_state_dict(cfg)
+    model = dino.load_dinov2(sd, image_size=16, num_heads=4)
     enc = dino.DinoV2Encoder(model, input_size=32, num_views=3)  # 32 px images resized to 16
-    net = dino.DinoV2TokenizerNet(enc, width=16, stem_width=8, blocks=1, rng=0)
+    # an rbg key: its init program compiles ~3x faster on CPU than threefry's (the default)
+    net = dino.DinoV2TokenizerNet(enc, width=16, stem_width=8, blocks=1, rng=jax.random.key(0, impl="rbg"))
     vcfg = net.cfg
     assert (vcfg.image_size, vcfg.patch, vcfg.latent_dim, vcfg.num_patches) == (32, 8, 32, 16)
     trainable = jax.tree_util.tree_leaves_with_path(nnx.state(net, nnx.Param))
@@ -363,7 +369,7 @@ def test_encoder_contract_and_frozen_decoder():
     assert np.isfinite(np.asarray(z)).all() and np.isfinite(np.asarray(recon)).all()
     # the encoder output equals DINOv2 on the resized image, and carries no gradient
     x = jax.image.resize(model.preprocess(images[1]), (16, 16, 3), method="bilinear")
-    np.testing.assert_allclose(np.asarray(z[1]), np.asarray(model.features(x)["patches"]), atol=1e-5)
+    np.testing.assert_allclose(np.asarray(z[1]), ref_forward(sd, None, 4, pixels=np.asarray(x))["patches"], atol=2e-4)
     with pytest.raises(ValueError, match=r"images: expected shape \(3, 32, 32, 3\)"):
         tok.encode(params, images[:, :16, :16])
 
