@@ -244,6 +244,13 @@ def test_convert_episodes_generic_source(tmp_path):
                                                                   "progress": np.zeros(4)})], tmp_path / "o2")
     with pytest.raises(ValueError, match="no episodes"):
         lr.convert_episodes([], tmp_path / "o3")
+    with pytest.raises(KeyError, match=r"unknown field\(s\) \['joint_positions'\]"):
+        lr.convert_episodes([lr.SourceEpisode(images={}, fields={"joint_positions": np.zeros((3, 7))})], tmp_path / "o4")
+    with pytest.raises(KeyError, match=r"unknown view\(s\) \['front'\]"):
+        lr.convert_episodes([lr.SourceEpisode(images={"front": np.zeros((3, 8, 8, 3), np.uint8)}, fields={})],
+                            tmp_path / "o5")
+    with pytest.raises(FileExistsError, match="already holds a dataset"):
+        lr.convert_episodes([ep], tmp_path / "o", image_size=8)
 
 
 def test_cli_import_data(tmp_path):

@@ -62,6 +62,8 @@ Source = tuple[str, int, int] | tuple[str] | str
 OPEN_WIDTH = 0.08  # the Panda's fully open finger gap (m), as the simulator
 MAX_TRANS, MAX_ROT = 0.05, 0.25  # action bounds per control step (docs/contracts.md)
 SUPPORTED_VERSIONS = ("v2.0", "v2.1")
+SOURCE_FIELDS = ("joint_pos", "gripper", "gripper_command", "ee_pos", "ee_quat", "actions", "joint_targets",
+                 "progress", "success")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -92,8 +94,7 @@ class FieldMap:
             raise ValueError(f"FieldMap.quat_order: expected 'wxyz' or 'xyzw', got {self.quat_order!r}")
 
     def sources(self) -> dict[str, Source]:
-        out = {f: getattr(self, f) for f in ("joint_pos", "gripper", "gripper_command", "ee_pos", "ee_quat",
-                                              "actions", "joint_targets", "progress", "success")}
+        out = {f: getattr(self, f) for f in SOURCE_FIELDS}
         return {k: v for k, v in out.items() if v is not None}
 
 
@@ -123,6 +124,18 @@ class SourceEpisode:
     object_id: int = -1
     object: str = ""
     meta: dict = dataclasses.field(default_factory=dict)
+
+    def check(self) -> None:
+        """Raises for unknown view or field names (typos would otherwise fall back to defaults)."""
+        where = f"episode {self.meta.get('episode_index', '?')}"
+        bad = sorted(set(self.images) - set(VIEWS))
+        if bad:
+            raise KeyError(f"{where}: unknown view(s) {bad}; our views are {list(VIEWS)}")
+        bad = sorted(set(self.fields) - set(SOURCE_FIELDS))
+        if bad:
+            raise KeyError(f"{where}: unknown field(s) {bad}; known: {list(SOURCE_FIELDS)}")
+        if not self.images and not self.fields:
+            raise ValueError(f"{where}: no images and no fields")
 
     @property
     def length(self) -> int:
@@ -225,6 +238,7 @@ def episode_arrays(
     with the documented defaults for what is missing. ``defaults`` collects the names of the
     fields that were defaulted."""
     used = defaults if defaults is not None else set()
+    ep.check()
     length = ep.length
     stride = 1
     if target_hz is not None and ep.fps > target_hz:
@@ -372,6 +386,9 @@ def convert_episodes(
     (target_hz, gripper_kind, open_width, fk, clip_actions, assume_success)."""
     if shard_episodes < 1:
         raise ValueError(f"convert_episodes: shard_episodes must be >= 1, got {shard_episodes}")
+    if (Path(out) / "manifest.json").exists():
+        raise FileExistsError(f"convert_episodes: {str(out)!r} already holds a dataset (manifest.json); "
+                              "choose a new folder or delete it first")
     defaults: set[str] = set()
     hz = episode_kw.get("target_hz", 10.0)
     writer = ShardWriter(out, config={"source": "import", **dict(config or {}), "image_size": image_size,
