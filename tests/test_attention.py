@@ -1,4 +1,5 @@
-"""RoPE, mask rules, the attention modules and the KV ring (single layer, tiny sizes)."""
+"""RoPE, mask rules, the attention modules (world model and the shared multi-head attention of the
+policy/text encoder), the KV ring and in-place ring decoding (single layer, tiny sizes)."""
 
 from __future__ import annotations
 
@@ -14,11 +15,16 @@ from hypothesis import strategies as st
 from dreamsteer_jax.models.attention import (
     CrossAttention,
     KVRing,
+    MultiHeadAttention,
     SpatialAttention,
     TemporalAttention,
+    attend,
+    attend_keys,
+    attend_present_first,
     banded_causal,
     grid_positions,
     rope,
+    use_cudnn,
 )
 
 D, HEADS, WINDOW = 32, 2, 4
@@ -148,3 +154,78 @@ def test_ring_stepping_equals_full_sequence(mods, kind):
         y, ring = one(ring, x[t], jnp.int32(t))
         outs.append(y)
     np.testing.assert_allclose(jnp.stack(outs), full, rtol=1e-5, atol=1e-5)
+
+
+def test_attend_ring_equals_full_sequence(mods):
+    """One frame at a time against a token-major ring (written first, then read in place) ==
+    banded attention over all frames; the ring here is smaller than the sequence, so it wraps."""
+    mod, n, total = mods["temporal"], 8, 9
+    x = jax.random.normal(jax.random.key(7), (total, n, D))
+    full = mod(x, jnp.arange(total))
+    ring_k = jnp.zeros((n, WINDOW, HEADS, D // HEADS))
+    ring_v, pos = jnp.zeros_like(ring_k), jnp.full((WINDOW,), -1, jnp.int32)
+
+    @jax.jit
+    def one(ring_k, ring_v, pos, xt, t):
+        q, k, v = mod.project(xt[None], t[None])
+        slot = t % WINDOW
+        pos = pos.at[slot].set(t)
+        ring_k = jax.lax.dynamic_update_slice_in_dim(ring_k, jnp.swapaxes(k, 0, 1), slot, axis=1)
+        ring_v = jax.lax.dynamic_update_slice_in_dim(ring_v, jnp.swapaxes(v, 0, 1), slot, axis=1)
+        return mod.attend_ring(q[0], t, ring_k, ring_v, pos), ring_k, ring_v, pos
+
+    outs = []
+    for t in range(total):
+        y, ring_k, ring_v, pos = one(ring_k, ring_v, pos, x[t], jnp.int32(t))
+        outs.append(y)
+    np.testing.assert_allclose(jnp.stack(outs), full, rtol=1e-5, atol=1e-5)
+    with pytest.raises(ValueError, match="joint=False"):
+        mods["joint"].attend_ring(jnp.zeros((3, HEADS, D // HEADS)), jnp.int32(0), ring_k[:3], ring_v[:3], pos)
+
+
+def test_attend_impls_and_fallback():
+    """impl="cudnn" falls back to XLA off-GPU / in fp32 (same numbers); bad names raise."""
+    q, k, v = (jax.random.normal(jax.random.key(i), (2, 5, HEADS, 8)) for i in range(3))
+    mask = jnp.arange(5)[None, None, None, :] < 3
+    ref = attend(q, k, v, mask)
+    assert not use_cudnn("cudnn", q, k)  # fp32 (and CPU in the tests)
+    np.testing.assert_allclose(attend(q, k, v, mask, "cudnn"), ref, rtol=1e-6)
+    np.testing.assert_allclose(attend(q, k, v, mask, "xla"), ref, rtol=1e-6)
+    # masked keys are ignored
+    np.testing.assert_allclose(attend(q, k.at[:, 3:].set(50.0), v.at[:, 3:].set(-7.0), mask), ref, rtol=1e-5)
+    with pytest.raises(ValueError, match="impl"):
+        attend(q, k, v, mask, "flash")
+
+
+@given(seed=st.integers(0, 1000), bits=st.integers(1, 2**6 - 1))
+@settings(max_examples=6, deadline=None)
+def test_present_first_equals_key_mask(seed, bits):
+    """The cuDNN-path formulation of a key mask (keys permuted present-first + sequence lengths),
+    evaluated with XLA here, equals the boolean-mask form, also under vmap (the steering batch)."""
+    key_mask = jnp.asarray([(bits >> i) & 1 == 1 for i in range(6)])
+    q, k, v = (jax.random.normal(jax.random.key(seed + i), (3, 2, 6, HEADS, 8)) for i in range(3))
+    masked = jax.vmap(lambda q, k, v: attend_keys(q, k, v, key_mask))(q, k, v)
+    ordered = jax.vmap(lambda q, k, v: attend_present_first(q, k, v, key_mask, "xla"))(q, k, v)
+    np.testing.assert_allclose(ordered, masked, rtol=1e-5, atol=1e-5)
+
+
+def test_multi_head_attention_masks_and_reuses_kv():
+    """The policy/text-encoder attention: biased q/k/v/o and no q/k norm (their checkpoints'
+    parameter tree), masked keys ignored, kv() computed once and reused by attend()."""
+    mha = MultiHeadAttention(D, HEADS, rngs=nnx.Rngs(0))
+    names = set(nnx.to_pure_dict(nnx.state(mha)))
+    assert names == {"q", "k", "v", "o"} and "bias" in nnx.to_pure_dict(nnx.state(mha))["q"]
+    x = jax.random.normal(jax.random.key(8), (6, D))
+    ctx = jax.random.normal(jax.random.key(9), (4, D))
+    mask = jnp.array([True, True, False, True])
+    y = mha.attend(x, *mha.kv(ctx), mask)
+    y2 = mha.attend(x, *mha.kv(ctx.at[2].set(30.0)), mask)
+    np.testing.assert_allclose(y, y2, atol=1e-5)
+    # the same numbers as a hand-written softmax attention
+    q = (x @ mha.q.kernel[...] + mha.q.bias[...]).reshape(6, HEADS, -1)
+    k, v = mha.kv(ctx)
+    logits = jnp.einsum("thd,shd->hts", q, k) / np.sqrt(D // HEADS)
+    w = jax.nn.softmax(jnp.where(mask[None, None], logits, -1e30), axis=-1)
+    ref = mha.o(jnp.einsum("hts,shd->thd", w, v).reshape(6, D))
+    np.testing.assert_allclose(y, ref, rtol=1e-4, atol=1e-5)
+    chex.assert_shape(mha(x, jnp.ones(6, bool)), (6, D))

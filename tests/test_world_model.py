@@ -211,3 +211,18 @@ def test_large_presets_by_shape(name):
 
 def test_param_count_matches_instance(params):
     assert wm.param_count(CFG) == params.num_params()
+
+
+def test_bf16_params_run_in_bf16_and_track_fp32(params):
+    """``cast_params``: activations follow the parameters (the speed benchmarks' bf16 inference)."""
+    bf = wm.cast_params(params, jnp.bfloat16)
+    assert {x.dtype for x in jax.tree.leaves(bf.state) if jnp.issubdtype(x.dtype, jnp.floating)} == {jnp.dtype(jnp.bfloat16)}
+    tctx, h = 2, 4
+    z, base = latents(tctx, 5), controls(tctx - 1 + h, tctx, seed=5)
+    chunks = jnp.stack([base["actions"][tctx - 1 :] * s for s in (1.0, -1.0)])
+    ctx = dict(base, actions=base["actions"][: tctx - 1])
+    ref = jax.jit(wm.rollout_candidates)(params, z, ctx, chunks, ALL)
+    out = jax.jit(wm.rollout_candidates)(bf, z.astype(jnp.bfloat16), ctx, chunks, ALL)
+    assert out.dtype == jnp.bfloat16
+    err = float(jnp.max(jnp.abs(out.astype(jnp.float32) - ref)))
+    assert err < 0.05 * float(jnp.max(jnp.abs(ref))), err

@@ -12,8 +12,9 @@ Mask rules (declared once, used by training and cached inference alike):
   cross     visual queries at time t see the control tokens of time t only (time-aligned)
 
 RoPE is relative, so cached keys keep the absolute time index they were rotated with.
-All attention goes through ``jax.nn.dot_product_attention`` (cuDNN on GPU where it applies,
-XLA elsewhere).
+All attention in the package goes through ``attend`` (``jax.nn.dot_product_attention``: cuDNN's
+fused kernel on GPU where it applies, XLA elsewhere); ``MultiHeadAttention`` is the plain
+masked variant the policy and the text encoder use (``models.encoders`` re-exports it).
 """
 
 from __future__ import annotations
@@ -61,49 +62,139 @@ def banded_causal(q_pos: Int[Array, "Tq"], k_pos: Int[Array, "Tk"], window: int)
     return (k <= q) & (k > q - window) & (k >= 0)
 
 
+CUDNN_MIN_LEN = 64  # shorter query or key sequences use XLA (cuDNN gains nothing there)
+
+
+def use_cudnn(impl: str | None, q: jax.Array, k: jax.Array) -> bool:
+    """Whether ``attend`` takes cuDNN's fused kernel: asked for, an NVIDIA GPU backend, bf16/fp16,
+    head width a multiple of 8 up to 128, and query and key sequences of >= ``CUDNN_MIN_LEN``.
+    Decided at trace time from static shapes and dtypes, so one config runs on CPU and GPU."""
+    if impl != "cudnn":
+        return False
+    if jax.default_backend() != "gpu" or q.dtype not in (jnp.bfloat16, jnp.float16) or k.dtype != q.dtype:
+        return False
+    dh, tq, tk = q.shape[-1], q.shape[-3], k.shape[-3]
+    return dh % 8 == 0 and dh <= 128 and tq >= CUDNN_MIN_LEN and tk >= CUDNN_MIN_LEN
+
+
 def attend(
     q: Float[Array, "B Tq H Dh"],
     k: Float[Array, "B Tk H Dh"],
     v: Float[Array, "B Tk H Dh"],
-    mask: Bool[Array, "#B 1 Tq Tk"] | None = None,
+    mask: Bool[Array, "#B #H #Tq Tk"] | None = None,
     impl: str | None = None,
 ) -> Float[Array, "B Tq H Dh"]:
     """Scaled dot-product attention; ``mask`` True = may attend. Every query must see >= 1 key.
 
-    ``impl``: ``jax.nn.dot_product_attention``'s implementation (None = XLA, which jax 0.11
-    picks by default; "cudnn" = fused kernel on NVIDIA GPUs, bf16/fp16 only)."""
-    return jax.nn.dot_product_attention(q, k, v, mask=mask, implementation=impl)
+    The one attention kernel of the package (world model, policy, text encoder). ``impl``:
+    None or "xla" = XLA (softmax in float32); "cudnn" = cuDNN's fused flash attention where
+    ``use_cudnn`` allows it and no mask is given, XLA otherwise. (cuDNN takes a boolean mask as
+    an additive bias, whose ``jax.vmap`` rule fails for broadcast masks; key masks go through
+    ``attend_keys`` instead.)"""
+    if impl not in (None, "xla", "cudnn"):
+        raise ValueError(f"attend impl: expected None, 'xla' or 'cudnn', got {impl!r}")
+    if mask is None and use_cudnn(impl, q, k):
+        return jax.nn.dot_product_attention(q, k, v, implementation="cudnn")
+    return jax.nn.dot_product_attention(q, k, v, mask=mask, implementation="xla")
+
+
+def attend_present_first(q, k, v, key_mask: Bool[Array, "Tk"], implementation: str = "cudnn"):
+    """Key-masked attention as the fused kernels like it: keys/values permuted present-first
+    (stable), then cut by ``key_value_seq_lengths`` (cuDNN's padding mode, which skips the absent
+    keys and, unlike a boolean mask, batches under ``jax.vmap``). Attention is invariant to the
+    order of its keys, so this equals the masked form; the queries keep their order."""
+    order = jnp.argsort(~key_mask, stable=True)
+    count = jnp.maximum(jnp.sum(key_mask, dtype=jnp.int32), 1)
+    lengths = jnp.full((q.shape[0],), count, jnp.int32)
+    return jax.nn.dot_product_attention(q, k[:, order], v[:, order], key_value_seq_lengths=lengths,
+                                        implementation=implementation)
+
+
+def attend_keys(
+    q: Float[Array, "B Tq H Dh"],
+    k: Float[Array, "B Tk H Dh"],
+    v: Float[Array, "B Tk H Dh"],
+    key_mask: Bool[Array, "Tk"],
+    impl: str | None = None,
+) -> Float[Array, "B Tq H Dh"]:
+    """``attend`` with a per-key mask shared by every query (e.g. absent views' tokens); on the
+    cuDNN path through ``attend_present_first``."""
+    if use_cudnn(impl, q, k):
+        return attend_present_first(q, k, v, key_mask, "cudnn")
+    return attend(q, k, v, key_mask[None, None, None, :], "xla")
 
 
 # ---------------------------------------------------------------------------------- modules
 
 
 class Heads(nnx.Module):
-    """Q/K/V/O projections with per-head RMS norm on queries and keys (stable logits)."""
+    """Q/K/V/O projections of multi-head attention.
 
-    def __init__(self, dim: int, num_heads: int, *, kv_dim: int | None = None, rngs: nnx.Rngs):
+    ``qk_norm``: per-head RMS norm on queries and keys (stable logits; the world model).
+    ``qkv_bias``: biases on the Q/K/V projections (the policy and text encoder). The output
+    projection always has a bias. Parameter names: ``q``, ``k``, ``v``, ``o`` (+ ``q_norm``,
+    ``k_norm``)."""
+
+    def __init__(
+        self,
+        dim: int,
+        num_heads: int,
+        *,
+        kv_dim: int | None = None,
+        qk_norm: bool = True,
+        qkv_bias: bool = False,
+        rngs: nnx.Rngs,
+    ):
         if dim % num_heads:
             raise ValueError(f"dim: expected a multiple of num_heads={num_heads}, got {dim}")
         self.num_heads, self.head_dim = num_heads, dim // num_heads
         kv_dim = dim if kv_dim is None else kv_dim
-        self.q = nnx.Linear(dim, dim, use_bias=False, rngs=rngs)
-        self.k = nnx.Linear(kv_dim, dim, use_bias=False, rngs=rngs)
-        self.v = nnx.Linear(kv_dim, dim, use_bias=False, rngs=rngs)
+        self.q = nnx.Linear(dim, dim, use_bias=qkv_bias, rngs=rngs)
+        self.k = nnx.Linear(kv_dim, dim, use_bias=qkv_bias, rngs=rngs)
+        self.v = nnx.Linear(kv_dim, dim, use_bias=qkv_bias, rngs=rngs)
         self.o = nnx.Linear(dim, dim, rngs=rngs)
-        self.q_norm = nnx.RMSNorm(self.head_dim, rngs=rngs)
-        self.k_norm = nnx.RMSNorm(self.head_dim, rngs=rngs)
+        self.qk_norm = qk_norm
+        if qk_norm:
+            self.q_norm = nnx.RMSNorm(self.head_dim, rngs=rngs)
+            self.k_norm = nnx.RMSNorm(self.head_dim, rngs=rngs)
 
     def _split(self, x):
         return x.reshape(*x.shape[:-1], self.num_heads, self.head_dim)
 
     def queries(self, x: Float[Array, "... D"]) -> Float[Array, "... H Dh"]:
-        return self.q_norm(self._split(self.q(x)))
+        q = self._split(self.q(x))
+        return self.q_norm(q) if self.qk_norm else q
 
     def keys_values(self, x: Float[Array, "... Dkv"]) -> tuple[Float[Array, "... H Dh"], Float[Array, "... H Dh"]]:
-        return self.k_norm(self._split(self.k(x))), self._split(self.v(x))
+        k = self._split(self.k(x))
+        return (self.k_norm(k) if self.qk_norm else k), self._split(self.v(x))
 
     def out(self, o: Float[Array, "... H Dh"]) -> Float[Array, "... D"]:
         return self.o(o.reshape(*o.shape[:-2], -1))
+
+
+class MultiHeadAttention(Heads):
+    """Plain multi-head attention over token sequences (no RoPE), with a key mask; the keys and
+    values of a context can be projected once (``kv``) and reused (``attend``), e.g. the
+    policy's observation context across flow steps and samples. Biased Q/K/V, no q/k norm by
+    default (the parameter layout of the policy and text encoder checkpoints)."""
+
+    def __init__(self, dim: int, num_heads: int, *, qk_norm: bool = False, qkv_bias: bool = True,
+                 impl: str | None = None, rngs: nnx.Rngs):
+        super().__init__(dim, num_heads, qk_norm=qk_norm, qkv_bias=qkv_bias, rngs=rngs)
+        self.impl = impl
+
+    def kv(self, ctx: Float[Array, "S D"]) -> tuple[Float[Array, "S H Dh"], Float[Array, "S H Dh"]]:
+        return self.keys_values(ctx)
+
+    def attend(
+        self, x: Float[Array, "T D"], k: Float[Array, "S H Dh"], v: Float[Array, "S H Dh"], key_mask: Bool[Array, "S"]
+    ) -> Float[Array, "T D"]:
+        q = self.queries(x)
+        return self.out(attend(q[None], k[None], v[None], key_mask[None, None, None, :], self.impl)[0])
+
+    def __call__(self, x: Float[Array, "T D"], key_mask: Bool[Array, "T"]) -> Float[Array, "T D"]:
+        return self.attend(x, *self.kv(x), key_mask)
 
 
 class SpatialAttention(nnx.Module):
@@ -120,8 +211,7 @@ class SpatialAttention(nnx.Module):
         rot = jax.vmap(lambda a: rope(a, pos, self.rope_base))
         q = rot(self.heads.queries(x))
         k, v = self.heads.keys_values(x)
-        o = attend(q, rot(k), v, key_mask[None, None, None, :], self.impl)
-        return self.heads.out(o)
+        return self.heads.out(attend_keys(q, rot(k), v, key_mask, self.impl))
 
 
 class TemporalAttention(nnx.Module):
@@ -167,6 +257,23 @@ class TemporalAttention(nnx.Module):
             o = tr(attend(tr(q), tr(k), tr(v), mask[None, None], self.impl))
         return self.heads.out(o)
 
+    def attend_ring(
+        self,
+        q: Float[Array, "N H Dh"],
+        q_pos: Int[Array, ""],
+        ring_k: Float[Array, "N S H Dh"],
+        ring_v: Float[Array, "N S H Dh"],
+        ring_pos: Int[Array, "S"],
+    ) -> Float[Array, "N D"]:
+        """One frame's per-token queries against a token-major ring of keys/values that already
+        holds the frame itself (incremental decoding; ``joint=False`` only). The ring is read in
+        place: no concatenation, no transpose."""
+        if self.joint:
+            raise ValueError("attend_ring: per-token temporal attention only (joint=False)")
+        mask = banded_causal(q_pos[None], ring_pos, self.window)  # [1, S]
+        o = attend(q[:, None], ring_k, ring_v, mask[None, None], self.impl)  # [N, 1, H, Dh]
+        return self.heads.out(o[:, 0])
+
     def __call__(self, x: Float[Array, "T N D"], t_pos: Int[Array, "T"]) -> Float[Array, "T N D"]:
         q, k, v = self.project(x, t_pos)
         return self.attend(q, t_pos, k, v, t_pos)
@@ -179,9 +286,17 @@ class CrossAttention(nnx.Module):
         self.heads = Heads(dim, num_heads, rngs=rngs)
         self.impl = impl
 
-    def __call__(self, x: Float[Array, "T N D"], c: Float[Array, "T A D"]) -> Float[Array, "T N D"]:
-        k, v = self.heads.keys_values(c)
+    def kv(self, c: Float[Array, "T A D"]) -> tuple[Float[Array, "T A H Dh"], Float[Array, "T A H Dh"]]:
+        return self.heads.keys_values(c)
+
+    def attend_kv(
+        self, x: Float[Array, "T N D"], k: Float[Array, "T A H Dh"], v: Float[Array, "T A H Dh"]
+    ) -> Float[Array, "T N D"]:
+        """With keys/values projected beforehand (``kv``), e.g. for a whole horizon at once."""
         return self.heads.out(attend(self.heads.queries(x), k, v, None, self.impl))
+
+    def __call__(self, x: Float[Array, "T N D"], c: Float[Array, "T A D"]) -> Float[Array, "T N D"]:
+        return self.attend_kv(x, *self.kv(c))
 
 
 # ------------------------------------------------------------------------------- KV buffer

@@ -6,7 +6,8 @@ All single instance (no batch axis; vmap outside):
   are optionally FiLM-modulated by a conditioning vector (the instruction embedding), followed by
   a spatial-softmax keypoint readout (expected (x, y) per channel: where things are) concatenated
   with a global average pool (what is there).
-* ``Attention``: multi-head attention whose keys/values can be computed once (``kv``) and
+* ``Attention`` (= ``models.attention.MultiHeadAttention``, the package's one attention
+  implementation): multi-head attention whose keys/values can be computed once (``kv``) and
   reused, e.g. the policy's observation context across flow steps and samples.
 * ``TransformerBlock``: pre-LN self-attention (+ optional cross-attention to precomputed K/V)
   and an MLP.
@@ -24,6 +25,12 @@ import jax
 import jax.numpy as jnp
 from flax import nnx
 from jaxtyping import Array, Bool, Float, UInt8
+
+from dreamsteer_jax.models.attention import MultiHeadAttention
+
+# The one attention implementation (models.attention.attend); the name is kept for the policy and
+# text encoder, whose parameter trees (self_attn/cross_attn: q, k, v, o with biases) it preserves.
+Attention = MultiHeadAttention
 
 
 def check_image(image, size: int, name: str) -> None:
@@ -44,43 +51,6 @@ class MLP(nnx.Module):
 
     def __call__(self, x: Float[Array, "... d_in"]) -> Float[Array, "... d_out"]:
         return self.fc2(jax.nn.gelu(self.fc1(x)))
-
-
-class Attention(nnx.Module):
-    """Multi-head attention; ``kv`` projects a context once, ``attend`` uses it."""
-
-    def __init__(self, dim: int, num_heads: int, *, rngs: nnx.Rngs):
-        if dim % num_heads:
-            raise ValueError(f"Attention.dim: expected a multiple of num_heads={num_heads}, got {dim}")
-        self.num_heads = num_heads
-        self.head_dim = dim // num_heads
-        self.q = nnx.Linear(dim, dim, rngs=rngs)
-        self.k = nnx.Linear(dim, dim, rngs=rngs)
-        self.v = nnx.Linear(dim, dim, rngs=rngs)
-        self.o = nnx.Linear(dim, dim, rngs=rngs)
-
-    def _heads(self, x: Float[Array, "T D"]) -> Float[Array, "T N Dh"]:
-        return x.reshape(x.shape[0], self.num_heads, self.head_dim)
-
-    def kv(self, ctx: Float[Array, "S D"]) -> tuple[Float[Array, "S N Dh"], Float[Array, "S N Dh"]]:
-        return self._heads(self.k(ctx)), self._heads(self.v(ctx))
-
-    def attend(
-        self,
-        x: Float[Array, "T D"],
-        k: Float[Array, "S N Dh"],
-        v: Float[Array, "S N Dh"],
-        key_mask: Bool[Array, "S"],
-    ) -> Float[Array, "T D"]:
-        q = self._heads(self.q(x))
-        logits = jnp.einsum("tnd,snd->nts", q, k) / jnp.sqrt(self.head_dim).astype(q.dtype)
-        logits = jnp.where(key_mask[None, None, :], logits, jnp.finfo(logits.dtype).min)
-        weights = jax.nn.softmax(logits, axis=-1)
-        out = jnp.einsum("nts,snd->tnd", weights, v).reshape(x.shape[0], -1)
-        return self.o(out)
-
-    def __call__(self, x: Float[Array, "T D"], key_mask: Bool[Array, "T"]) -> Float[Array, "T D"]:
-        return self.attend(x, *self.kv(x), key_mask)
 
 
 class TransformerBlock(nnx.Module):

@@ -24,6 +24,13 @@ frame), state tokens get the embodiment's dead-reckoned state (``tokenizers.imag
 for the Franka, ee position + cumulative dp, orientation composed with each rotation vector,
 gripper width held). The open-loop training loss uses the same rule.
 
+Inference. ``rollout`` / ``rollout_candidates`` use the batched fast path ``_imagine`` (the
+control stream for the whole horizon first, then visual-only steps over token-major per-layer KV
+rings written in place); ``prefill`` / ``step`` keep a ``WMCache`` for frame-by-frame use;
+``rollout_recompute`` reruns ``forward`` every step (the reference). All three agree (tests).
+Precision follows the parameters: ``cast_params(params, jnp.bfloat16)`` runs bf16 matmuls with
+fp32 accumulation and fp32 norms/softmax. ``rollout_flops`` / ``train_flops`` count the work.
+
 Rollout controls (``rollout``/``rollout_recompute``): a dict of data fields (docs/contracts.md)
 with ``actions`` [Tctx + H - 1, 7] (the Tctx - 1 past actions, then the H-step candidate chunk)
 and the state fields (``ee_pos``, ``ee_quat``, ``gripper_width``) for the Tctx context frames
@@ -152,26 +159,66 @@ class Block(nnx.Module):
         self.n_cross_q, self.n_cross_kv, self.cross = norm(), norm(), CrossAttention(d, h, impl=impl, rngs=rngs)
         self.n_mlp, self.mlp = norm(), FeedForward(d, cfg.mlp_ratio, rngs=rngs)
 
+    # The control stream never reads the visual stream (the visual tokens only query it through
+    # the cross-attention), so it can run apart: for a whole horizon at once before imagining.
+
+    def control(self, c, t_pos, mem=None):
+        """(ii): c [T, A, D] at times ``t_pos`` -> (new c, this chunk's temporal (k, v));
+        ``mem`` = None or (k, v, pos) of cached earlier frames."""
+        qc, kc, vc = self.ctl_temporal.project(self.n_ctl(c), t_pos)
+        kv = (kc, vc, t_pos) if mem is None else _with_memory(mem, kc, vc, t_pos)
+        c = c + self.ctl_temporal.attend(qc, t_pos, *kv)
+        c = c + self.ctl_mlp(self.n_ctl_mlp(c))
+        return c, (kc, vc)
+
+    def cross_kv(self, c):
+        """Cross-attention keys/values of the control tokens c [T, A, D] (each [T, A, H, Dh])."""
+        return self.cross.kv(self.n_cross_kv(c))
+
+    def visual(self, x, t_pos, pos2d, key_mask, cross_kv, mem=None):
+        """(i) and (iii) and the MLP: x [T, N, D] -> (new x, this chunk's temporal (k, v))."""
+        x = x + self.spatial(self.n_spatial(x), pos2d, key_mask)
+        q, k, v = self.temporal.project(self.n_temporal(x), t_pos)
+        kv = (k, v, t_pos) if mem is None else _with_memory(mem, k, v, t_pos)
+        x = x + self.temporal.attend(q, t_pos, *kv)
+        x = x + self.cross.attend_kv(self.n_cross_q(x), *cross_kv)
+        x = x + self.mlp(self.n_mlp(x))
+        return x, (k, v)
+
+    def visual_decode(self, x, t, pos2d, key_mask, cross_kv, ring_k, ring_v, ring_pos, slot):
+        """``visual`` for ONE frame x [N, D] at time ``t`` against a token-major ring
+        (ring_k/ring_v [N, S, H, Dh], ring_pos [S] already listing ``t`` at ``slot``): this
+        frame's keys/values are written into the ring in place, then attended with it.
+        Returns (new x, ring_k, ring_v)."""
+        x = x + self.spatial(self.n_spatial(x)[None], pos2d, key_mask)[0]
+        q, k, v = self.temporal.project(self.n_temporal(x)[None], t[None])  # [1, N, H, Dh]
+        write = lambda ring, new: jax.lax.dynamic_update_slice_in_dim(  # noqa: E731
+            ring, jnp.swapaxes(new, 0, 1).astype(ring.dtype), slot, axis=1)
+        ring_k, ring_v = write(ring_k, k), write(ring_v, v)
+        x = x + self.temporal.attend_ring(q[0], t, ring_k, ring_v, ring_pos)
+        ck, cv = cross_kv
+        x = x + self.cross.attend_kv(self.n_cross_q(x)[None], ck[None], cv[None])[0]
+        x = x + self.mlp(self.n_mlp(x))
+        return x, ring_k, ring_v
+
     def __call__(self, x, c, t_pos, pos2d, key_mask, mem):
         """x [T, N, D], c [T, A, D] of a chunk of new frames at times ``t_pos`` [T];
         ``mem`` = None or (vis_k, vis_v, ctl_k, ctl_v, ring_pos) of this layer's cached frames.
         Returns the new (x, c) and this chunk's temporal (vis_k, vis_v, ctl_k, ctl_v)."""
-        x = x + self.spatial(self.n_spatial(x), pos2d, key_mask)
-        q, k, v = self.temporal.project(self.n_temporal(x), t_pos)
-        qc, kc, vc = self.ctl_temporal.project(self.n_ctl(c), t_pos)
-        if mem is None:
-            kv_x, kv_c = (k, v, t_pos), (kc, vc, t_pos)
-        else:
+        mem_x = mem_c = None
+        if mem is not None:
             mk, mv, mkc, mvc, ring_pos = mem
-            cat = lambda a, b: jnp.concatenate([a, b.astype(a.dtype)], axis=0)  # noqa: E731
-            all_pos = jnp.concatenate([ring_pos, t_pos])
-            kv_x, kv_c = (cat(mk, k), cat(mv, v), all_pos), (cat(mkc, kc), cat(mvc, vc), all_pos)
-        x = x + self.temporal.attend(q, t_pos, *kv_x)
-        c = c + self.ctl_temporal.attend(qc, t_pos, *kv_c)
-        c = c + self.ctl_mlp(self.n_ctl_mlp(c))
-        x = x + self.cross(self.n_cross_q(x), self.n_cross_kv(c))
-        x = x + self.mlp(self.n_mlp(x))
+            mem_x, mem_c = (mk, mv, ring_pos), (mkc, mvc, ring_pos)
+        c, (kc, vc) = self.control(c, t_pos, mem_c)
+        x, (k, v) = self.visual(x, t_pos, pos2d, key_mask, self.cross_kv(c), mem_x)
         return x, c, (k, v, kc, vc)
+
+
+def _with_memory(mem, k, v, t_pos):
+    """Cached keys/values/positions followed by a chunk's own."""
+    mk, mv, pos = mem
+    cat = lambda a, b: jnp.concatenate([a, b.astype(a.dtype)], axis=0)  # noqa: E731
+    return cat(mk, k), cat(mv, v), jnp.concatenate([pos, t_pos])
 
 
 def _time_len(controls: Controls, field: str) -> int:
@@ -226,15 +273,35 @@ class WorldModel(nnx.Module):
 
     # ---------------------------------------------------------------- the core pass
 
+    @property
+    def compute_dtype(self):
+        """Activations follow the parameters: cast the params (``cast_params``) to run in bf16."""
+        return self.vis_in.kernel.dtype
+
+    def _embed(self, z, view_mask):
+        """z [T, V, P, Dx] -> visual tokens x [T, N, D] (absent views zeroed)."""
+        cfg, dt = self.cfg, self.compute_dtype
+        vmask = view_mask.astype(dt)[None, :, None, None]
+        x = self.vis_in(z.astype(dt) * vmask) + self.view_embed[...].astype(dt)[None, :, None, :]
+        return x.reshape(z.shape[0], cfg.num_tokens, cfg.d_model)
+
+    def _embed_controls(self, controls):
+        """controls (fields [T, .]) -> control tokens c [T, A, D]."""
+        c = self.ctl_in(self.tokenizer(controls).astype(self.compute_dtype)) + self.ctl_embed[...][None]
+        chex.assert_shape(c, (None, self.tokenizer.num_tokens, self.cfg.d_model))
+        return c
+
+    def _readout(self, x, z, view_mask):
+        """Residual prediction z + delta(x) in z's dtype; absent views zeroed."""
+        delta = self.out_proj(self.out_norm(x)).reshape(z.shape)
+        return (z + delta.astype(z.dtype)) * view_mask.astype(z.dtype)[None, :, None, None]
+
     def _core(self, z, controls, view_mask, t_pos, cache: WMCache | None):
         """Runs a chunk of T new frames (at times t_pos) through all layers."""
         cfg = self.cfg
-        t = z.shape[0]
-        vmask = view_mask.astype(z.dtype)[None, :, None, None]
-        x = self.vis_in(z * vmask) + self.view_embed[...][None, :, None, :]
-        x = x.reshape(t, cfg.num_tokens, cfg.d_model)
-        c = self.ctl_in(self.tokenizer(controls)) + self.ctl_embed[...][None]
-        chex.assert_shape(c, (t, self.tokenizer.num_tokens, cfg.d_model))
+        x = self._embed(z, view_mask)
+        c = self._embed_controls(controls)
+        chex.assert_shape(c, (z.shape[0], self.tokenizer.num_tokens, cfg.d_model))
         pos2d = grid_positions(cfg.num_views, cfg.grid)
         key_mask = jnp.repeat(view_mask, cfg.num_patches)
 
@@ -251,15 +318,100 @@ class WorldModel(nnx.Module):
             ring_pos = jnp.broadcast_to(cache.vis.pos, (cfg.layers, cache.vis.slots))
             mem = (*mem, ring_pos)
         (x, _), kv = jax.lax.scan(layer, (x, c), (stacked, mem))
-        delta = self.out_proj(self.out_norm(x)).reshape(z.shape)
-        z_next = (z + delta.astype(z.dtype)) * vmask
+        z_next = self._readout(x, z, view_mask)
         if cache is None:
             return z_next, None
         vk, vv, ck, cv = kv
         new = WMCache(
-            vis=cache.vis.append(vk, vv, t_pos), ctl=cache.ctl.append(ck, cv, t_pos), t=cache.t + t, view_mask=cache.view_mask
+            vis=cache.vis.append(vk, vv, t_pos), ctl=cache.ctl.append(ck, cv, t_pos), t=cache.t + t_pos.shape[0],
+            view_mask=cache.view_mask,
         )
         return z_next, new
+
+    # ------------------------------------------------------- batched imagination (fast path)
+
+    def _imagine(self, z_ctx: Float[Array, "Tctx V P Dx"], ctl: Controls, view_mask: Bool[Array, "V"]):
+        """Imagines C candidates from one shared context: ``ctl`` holds each candidate's full
+        controls (fields [C, Tctx - 1 + H, .], states already imagined). Returns [C, H, V, P, Dx].
+
+        1. Control stream, all candidates and all frames in one pass (it never reads the visual
+           stream): per layer, the cross-attention keys/values of every frame.
+        2. Visual prefill of the Tctx - 1 context frames, ONCE (they are the same for every
+           candidate), into per-layer token-major rings of S = min(T_c, Tctx - 1 + H) slots.
+        3. ``lax.scan`` over the H steps; each step runs only the visual stream of one frame per
+           candidate (``jax.vmap`` over candidates, so every projection is one matmul over
+           C * V * P tokens), its layers unrolled so that each layer's ring is its own buffer,
+           updated in place at a slot index shared by all candidates.
+        The layers' parameters are sliced out of the stacked tree once per call (not per step),
+        so no step copies weights; stage 1 and 2 run once, so unrolling them costs only compile.
+        """
+        cfg, dt = self.cfg, self.compute_dtype
+        emb = self.embodiment
+        tctx = z_ctx.shape[0]
+        n_cand, total = np.shape(ctl[emb.action_field])[:2]
+        h = total - tctx + 1
+        slots = min(cfg.context, total)
+        graphdef, stacked = nnx.split(self.blocks)
+        layer_states = [jax.tree.map(lambda a, i=i: a[i], stacked) for i in range(cfg.layers)]
+        pos2d = grid_positions(cfg.num_views, cfg.grid)
+        key_mask = jnp.repeat(view_mask, cfg.num_patches)
+
+        # 1. the control stream -> cross K/V [C, L, T, A, heads, Dh]
+        def control_stream(ctl_one):
+            t_pos = jnp.arange(total, dtype=jnp.int32)
+            c, kvs = self._embed_controls(ctl_one), []
+            for st in layer_states:
+                blk = nnx.merge(graphdef, st)
+                c, _ = blk.control(c, t_pos)
+                kvs.append(blk.cross_kv(c))
+            return tuple(jnp.stack(x) for x in zip(*kvs))
+
+        cross_k, cross_v = jax.vmap(control_stream)(ctl)
+
+        # 2. the shared visual prefill of the context frames 0 .. Tctx - 2
+        ring_shape = (cfg.num_tokens, slots, cfg.heads, cfg.head_dim)
+        rings = [(jnp.zeros(ring_shape, dt), jnp.zeros(ring_shape, dt)) for _ in range(cfg.layers)]
+        ring_pos = jnp.full((slots,), -1, jnp.int32)
+        tp = tctx - 1
+        if tp > 0:
+            keep = min(tp, slots)  # static: the last `keep` context frames fit the ring
+            times = np.arange(tp - keep, tp)
+            slot_idx = times % slots
+            x = self._embed(z_ctx[:tp], view_mask)
+            t_pos = jnp.arange(tp, dtype=jnp.int32)
+            for i, st in enumerate(layer_states):
+                # context frames' controls are the same for every candidate: take candidate 0's
+                x, (k, v) = nnx.merge(graphdef, st).visual(x, t_pos, pos2d, key_mask,
+                                                           (cross_k[0, i, :tp], cross_v[0, i, :tp]))
+                put = lambda ring, new: ring.at[:, slot_idx].set(jnp.swapaxes(new[-keep:], 0, 1).astype(dt))  # noqa: E731
+                rings[i] = (put(rings[i][0], k), put(rings[i][1], v))
+            ring_pos = ring_pos.at[slot_idx].set(jnp.asarray(times, jnp.int32))
+        rings = jax.tree.map(lambda r: jnp.broadcast_to(r, (n_cand, *r.shape)), rings)
+
+        # 3. the H imagined steps
+        def frame(z, rings, ck, cv, t, slot, ring_pos):  # one candidate, one frame
+            x = self._embed(z[None], view_mask)[0]
+            new = []
+            for i, st in enumerate(layer_states):
+                x, rk, rv = nnx.merge(graphdef, st).visual_decode(
+                    x, t, pos2d, key_mask, (ck[i], cv[i]), *rings[i], ring_pos, slot)
+                new.append((rk, rv))
+            return self._readout(x[None], z[None], view_mask)[0], new
+
+        def body(carry, xs):
+            z, rings, ring_pos = carry
+            j, ck, cv = xs
+            t = (tctx - 1 + j).astype(jnp.int32)
+            slot = t % slots
+            ring_pos = jax.lax.dynamic_update_index_in_dim(ring_pos, t, slot, 0)
+            z, rings = jax.vmap(frame, in_axes=(0, 0, 0, 0, None, None, None))(z, rings, ck, cv, t, slot, ring_pos)
+            return (z, rings, ring_pos), z
+
+        step_kv = lambda a: jnp.moveaxis(a[:, :, tctx - 1 :], 2, 0)  # noqa: E731  [H, C, L, A, heads, Dh]
+        z0 = jnp.broadcast_to(z_ctx[-1], (n_cand, *z_ctx.shape[1:]))
+        _, preds = jax.lax.scan(body, (z0, rings, ring_pos),
+                                (jnp.arange(h, dtype=jnp.int32), step_kv(cross_k), step_kv(cross_v)))
+        return jnp.swapaxes(preds, 0, 1)
 
     # ----------------------------------------------------------------- public API
 
@@ -277,8 +429,9 @@ class WorldModel(nnx.Module):
 
     __call__ = forward
 
-    def empty_cache(self, view_mask: Bool[Array, "V"], dtype=jnp.float32) -> WMCache:
+    def empty_cache(self, view_mask: Bool[Array, "V"], dtype=None) -> WMCache:
         cfg = self.cfg
+        dtype = self.compute_dtype if dtype is None else dtype
         ring = lambda n: KVRing.empty(cfg.layers, cfg.context, n, cfg.heads, cfg.head_dim, dtype)  # noqa: E731
         return WMCache(
             vis=ring(cfg.num_tokens), ctl=ring(self.tokenizer.num_tokens), t=jnp.zeros((), jnp.int32), view_mask=view_mask
@@ -290,7 +443,7 @@ class WorldModel(nnx.Module):
         self.check_view_mask(view_mask)
         tp = z_ctx.shape[0]
         check_controls(self.embodiment, controls_ctx, {f: tp for f in self.embodiment.fields})
-        cache = self.empty_cache(view_mask, z_ctx.dtype)
+        cache = self.empty_cache(view_mask)
         if tp == 0:
             return cache
         return self._core(z_ctx, controls_ctx, view_mask, jnp.arange(tp, dtype=jnp.int32), cache)[1]
@@ -309,8 +462,7 @@ class WorldModel(nnx.Module):
     ) -> Float[Array, "H V P Dx"]:
         """Autoregressive H-step imagination with the KV cache (``lax.scan`` over steps)."""
         tctx, h, full = self._rollout_controls(z_context, controls, view_mask, horizon)
-        cache = self.prefill(z_context[: tctx - 1], _slice(full, 0, tctx - 1), view_mask)
-        out = self._steps(cache, z_context[tctx - 1], _slice(full, tctx - 1, tctx - 1 + h))
+        out = self._imagine(z_context, {k: v[None] for k, v in full.items()}, view_mask)[0]
         chex.assert_shape(out, (h, *z_context.shape[1:]))
         return out
 
@@ -321,28 +473,28 @@ class WorldModel(nnx.Module):
         chunks: Float[Array, "C H 7"],
         view_mask: Bool[Array, "V"],
     ) -> Float[Array, "C H V P Dx"]:
-        """``rollout`` for C candidate chunks sharing one context: the Tctx - 1 frames whose
-        actions are known are prefilled once; only the per-candidate steps are vmapped.
-        ``context_controls``: ``actions`` [Tctx - 1, 7] (past) and state fields [Tctx]."""
+        """``rollout`` for C candidate chunks sharing one context, as one batched computation
+        (see ``_imagine``): the context frames are prefilled once, each step is one pass over
+        all candidates' frames. ``context_controls``: ``actions`` [Tctx - 1, 7] (past) and
+        state fields [Tctx]."""
         emb = self.embodiment
         self.check_latents(z_context, "z_context")
+        self.check_view_mask(view_mask)
         tctx = z_context.shape[0]
         if tctx < 1:
             raise ValueError("z_context: expected at least one context frame, got 0")
-        if chunks.ndim != 3 or chunks.shape[2] != emb.action_dim:
-            raise ValueError(f"chunks: expected shape [C, H, {emb.action_dim}], got {chunks.shape}")
+        if chunks.ndim != 3 or chunks.shape[2] != emb.action_dim or chunks.shape[1] < 1:
+            raise ValueError(f"chunks: expected shape [C, H >= 1, {emb.action_dim}], got {chunks.shape}")
         lengths = {f: tctx for f in emb.state_fields} | {emb.action_field: tctx - 1}
         check_controls(emb, context_controls, lengths)
-        past = {f: v[: tctx - 1] for f, v in context_controls.items()}
-        cache = self.prefill(z_context[: tctx - 1], past, view_mask)
 
-        def one(chunk):
+        def full(chunk):
             ctl = dict(context_controls)
-            ctl[emb.action_field] = jnp.concatenate([context_controls[emb.action_field], chunk], axis=0)
-            full = imagined_controls(emb, ctl, tctx)
-            return self._steps(cache, z_context[tctx - 1], _slice(full, tctx - 1, ctl[emb.action_field].shape[0]))
+            ctl[emb.action_field] = jnp.concatenate([context_controls[emb.action_field], chunk.astype(
+                context_controls[emb.action_field].dtype)], axis=0)
+            return imagined_controls(emb, ctl, tctx)
 
-        out = jax.vmap(one)(chunks)
+        out = self._imagine(z_context, jax.vmap(full)(chunks), view_mask)
         chex.assert_shape(out, (chunks.shape[0], chunks.shape[1], *z_context.shape[1:]))
         return out
 
@@ -385,21 +537,6 @@ class WorldModel(nnx.Module):
         check_controls(emb, controls, {f: tctx for f in emb.state_fields})
         return tctx, h, imagined_controls(emb, controls, tctx)
 
-    def _steps(self, cache: WMCache, z_last, ctl_tail: Controls):
-        """Steps the cache through the H controls of ``ctl_tail``, feeding back predictions."""
-
-        def body(carry, ctl):
-            cache, z = carry
-            z_next, cache = self.step(cache, z, ctl)
-            return (cache, z_next), z_next
-
-        _, preds = jax.lax.scan(body, (cache, z_last), ctl_tail)
-        return preds
-
-
-def _slice(controls: Controls, start: int, stop: int) -> dict:
-    return {k: v[start:stop] for k, v in controls.items()}
-
 
 def imagined_controls(emb: Embodiment, controls: Controls, t_known: int) -> dict:
     """Controls whose state fields are extended from ``t_known`` known steps to the length of the
@@ -422,6 +559,13 @@ def imagined_controls(emb: Embodiment, controls: Controls, t_known: int) -> dict
 
 def init_world_model(cfg: WorldModelConfig, rng: jax.Array) -> ModelParams:
     return ModelParams.of(WorldModel(cfg, rngs=nnx.Rngs(rng)))
+
+
+def cast_params(params: ModelParams, dtype) -> ModelParams:
+    """The same model with floating parameters in ``dtype``; activations follow (bf16 inference:
+    bf16 matmul inputs, float32 accumulation inside the matmuls, float32 norms and softmax)."""
+    cast = lambda x: x.astype(dtype) if jnp.issubdtype(x.dtype, jnp.floating) else x  # noqa: E731
+    return ModelParams(graphdef=params.graphdef, state=jax.tree.map(cast, params.state))
 
 
 def param_count(cfg: WorldModelConfig) -> int:
@@ -454,3 +598,56 @@ def rollout_recompute(params: ModelParams, z_context, controls: Controls, view_m
 
 def rollout_candidates(params: ModelParams, z_context, context_controls: Controls, chunks, view_mask):
     return params.merge().rollout_candidates(z_context, context_controls, chunks, view_mask)
+
+
+# ------------------------------------------------------------------ analytic cost model
+
+
+def frame_flops(cfg: WorldModelConfig, t: int) -> dict[str, int]:
+    """Multiply-add FLOPs (2 per MAC) of one frame at absolute time ``t`` through the model: the
+    visual stream (V*P tokens) and the control stream (A tokens) separately, counting only the
+    keys a query may see (spatial: the frame; temporal: min(t + 1, T_c) frames; cross: A)."""
+    d, n, r = cfg.d_model, cfg.num_tokens, cfg.mlp_ratio
+    emb = get_embodiment(cfg.embodiment)
+    a = emb.num_tokens
+    tk = min(t + 1, cfg.context)
+    vis_layer = (8 * n * d * d + 4 * n * n * d  # spatial: q, k, v, o; QK^T and PV
+                 + 8 * n * d * d + 4 * n * tk * d  # temporal per token
+                 + 4 * n * d * d + 4 * n * a * d  # cross: q, o; attention over A tokens
+                 + 4 * r * n * d * d)  # MLP
+    ctl_layer = (8 * a * d * d + 4 * a * (a * tk) * d  # joint temporal over (time, token)
+                 + 4 * r * a * d * d  # control MLP
+                 + 4 * a * d * d)  # cross-attention keys/values
+    tok = sum(2 * c.width * cfg.control_hidden + 2 * cfg.control_hidden * c.num_tokens * cfg.control_dim
+              for c in emb.components)
+    return {
+        "visual": cfg.layers * vis_layer + 2 * 2 * n * cfg.latent_dim * d,  # + vis_in, out_proj
+        "control": cfg.layers * ctl_layer + 2 * a * cfg.control_dim * d + tok,
+    }
+
+
+def rollout_flops(cfg: WorldModelConfig, candidates: int, tctx: int, horizon: int, mode: str = "cached") -> int:
+    """FLOPs of imagining ``candidates`` chunks of ``horizon`` steps from ``tctx`` context frames.
+
+    ``cached``: the necessary work (``rollout_candidates``): the Tctx - 1 context frames once,
+    then one frame per candidate and step, plus the control stream of every candidate's frames.
+    ``sequential``: the same, with the context prefilled per candidate. ``recompute``: every step
+    reruns the whole Tctx + H - 1 frame buffer of every candidate (``rollout_recompute``)."""
+    total = tctx - 1 + horizon
+    f = [frame_flops(cfg, t) for t in range(total)]
+    ctl = sum(x["control"] for x in f)
+    ctx_vis = sum(x["visual"] for x in f[: tctx - 1])
+    step_vis = sum(x["visual"] for x in f[tctx - 1 :])
+    if mode == "cached":
+        return ctx_vis + candidates * (step_vis + ctl)
+    if mode == "sequential":
+        return candidates * (ctx_vis + step_vis + ctl)
+    if mode == "recompute":
+        return candidates * horizon * sum(x["visual"] + x["control"] for x in f)
+    raise ValueError(f"rollout_flops mode: expected 'cached', 'sequential' or 'recompute', got {mode!r}")
+
+
+def train_flops(cfg: WorldModelConfig, batch: int, window: int) -> int:
+    """FLOPs of one teacher-forcing training step on ``batch`` windows of ``window`` frames:
+    forward + backward = 3 x forward (weight and input gradients)."""
+    return 3 * batch * sum(sum(frame_flops(cfg, t).values()) for t in range(window))

@@ -1,0 +1,37 @@
+# The speed benchmarks on one GPU, in about 400 s of wall time including compiles.
+#
+#   . experiments/gpu/setup.sh && bash benchmarks/gpu_bench.sh "$OUT/results"
+#
+# Writes into the results dir given as $1 (default /tmp/results): steer_latency.json/.md (paper
+# preset, 1 and 2 views), latency.json/.md (sim preset stages + closed loop), wm_train_throughput.json/.md,
+# and bench_log.txt (everything printed). Each stage runs under `timeout`; a stage cut short keeps the
+# results it wrote so far (steer_latency after each view count, latency after each measurement).
+# Knobs (environment): T_STEER T_LATENCY T_TRAIN (s), STEER_VIEWS, STEER_CALLS, STEER_VARIANTS,
+# LAT_ENVS, LAT_EPISODE_LENGTH, TRAIN_BATCH, EXTRA_STEER / EXTRA_LATENCY / EXTRA_TRAIN (more flags).
+set -o pipefail
+R=${1:-/tmp/results}
+mkdir -p "$R"
+LOG="$R/bench_log.txt"
+: > "$LOG"
+export JAX_COMPILATION_CACHE_DIR=${JAX_COMPILATION_CACHE_DIR:-/tmp/jax_cache}
+T0=$(date +%s)
+say() { echo "[gpu_bench +$(( $(date +%s) - T0 ))s] $*" | tee -a "$LOG"; }
+stage() {  # stage NAME LIMIT_S CMD...
+  local name=$1 limit=$2; shift 2
+  say "start $name (limit ${limit}s): $*"
+  timeout --kill-after=10 "$limit" "$@" 2>&1 | grep --line-buffered -v -e 'Failed to import warp' -e 'mujoco_warp' | tee -a "$LOG"
+  local rc=${PIPESTATUS[0]}
+  [ "$rc" = 124 ] && say "$name: TIMED OUT after ${limit}s (partial results kept)" || say "$name: exit $rc"
+}
+python3 -c "import jax; print('jax', jax.__version__, jax.devices())" 2>&1 | tee -a "$LOG"
+python3 -c "import torch; print('torch', torch.__version__, 'cuda', torch.cuda.is_available())" 2>&1 | tail -1 | tee -a "$LOG"
+
+stage steer_latency "${T_STEER:-200}" python3 benchmarks/steer_latency.py --preset paper \
+  --views ${STEER_VIEWS:-1 2} --calls "${STEER_CALLS:-30}" --variants ${STEER_VARIANTS:-cached recompute sequential torch} \
+  --results "$R" ${EXTRA_STEER:-}
+stage latency "${T_LATENCY:-130}" python3 experiments/latency.py --preset sim --envs ${LAT_ENVS:-64 256 1024} \
+  --episode-length "${LAT_EPISODE_LENGTH:-20}" --results "$R" ${EXTRA_LATENCY:-}
+stage wm_train_throughput "${T_TRAIN:-80}" python3 benchmarks/wm_train_throughput.py --preset paper \
+  --batch "${TRAIN_BATCH:-4}" --results "$R" ${EXTRA_TRAIN:-}
+say "done; files in $R:"
+ls -la "$R" | tee -a "$LOG"
