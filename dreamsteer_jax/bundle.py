@@ -148,3 +148,14 @@ def random_bundle(preset: str, seed: int = 0) -> tuple[Config, SteerSystem, Stee
     return cfg, SteerSystem(policy=policy, vision=vision, value=critic), params
 
 
+
+
+def save_random_bundle(out: str | os.PathLike, preset: str, seed: int = 0) -> Path:
+    """Writes randomly initialised models of ``preset`` as a bundle folder at ``out`` (smoke runs
+    and tests of the ``--checkpoints`` path, e.g. ``dreamsteer eval --preset tiny``)."""
+    cfg = get_config(preset)
+    keys = jax.random.split(jax.random.key(seed), len(COMPONENTS))
+    for key, component in zip(keys, COMPONENTS):
+        module = MODULES[component](_component_cfg(cfg, component), rngs=nnx.Rngs(key))
+        checkpoint.save_model(module, str(Path(out) / component))
+    return write_manifest(out, cfg, extra={"random_weights": True, "seed": seed})

@@ -324,11 +324,19 @@ def parse_procedural(raw: Any, where: str = "procedural") -> ProceduralSpec:
 
 def _read(path: pathlib.Path) -> Any:
     text = path.read_text()
+    if not text.strip():
+        raise ValueError(f"objects file {path}: expected a mapping with an 'objects' list, got an empty file")
     if path.suffix.lower() in (".yaml", ".yml"):
         import yaml  # a pinned dependency; imported lazily as most users never need it
 
-        return yaml.safe_load(text)
-    return json.loads(text)
+        try:
+            return yaml.safe_load(text)
+        except yaml.YAMLError as e:
+            raise ValueError(f"objects file {path}: not valid YAML ({e})") from e
+    try:
+        return json.loads(text)
+    except json.JSONDecodeError as e:
+        raise ValueError(f"objects file {path}: not valid JSON ({e}); YAML files need a .yaml/.yml suffix") from e
 
 
 def load_catalogue(path: str | pathlib.Path | None = None, extend: bool = True) -> Catalogue:

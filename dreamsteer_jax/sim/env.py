@@ -37,6 +37,7 @@ import numpy as np
 from jaxtyping import Array, Bool, Float, Int
 from mujoco import mjx
 
+from dreamsteer_jax.checks import check_array
 from dreamsteer_jax.sim import kinematics as kin
 from dreamsteer_jax.sim import render as rnd
 from dreamsteer_jax.sim import tasks as tk
@@ -306,8 +307,11 @@ class Env:
     def reset(self, rng: jax.Array) -> EnvState:
         """A new episode from ``rng`` (deterministic in it): scene, target, receptacle, distractors,
         poses, colours and a perturbed home configuration with the gripper open."""
-        if rng.shape not in ((), (2,)):
-            raise ValueError(f"rng: expected one PRNG key (shape () or (2,); vmap for batches), got {rng.shape}")
+        if not hasattr(rng, "shape") or rng.shape not in ((), (2,)):
+            raise ValueError(f"rng: expected one PRNG key (shape () or (2,); vmap for batches), "
+                             f"got {getattr(rng, 'shape', type(rng).__name__)}")
+        if not jnp.issubdtype(rng.dtype, jax.dtypes.prng_key) and rng.dtype != jnp.uint32:
+            raise TypeError(f"rng: expected a PRNG key (jax.random.key or a uint32[2] raw key), got dtype {rng.dtype}")
         info, m = self.info, self.mj_model
         k_ep, k_layout, k_q, k_col, k_state = jax.random.split(rng, 5)
         target, tslot, rec, slot_object = self._sample_episode(k_ep)
@@ -366,7 +370,8 @@ class Env:
 
         Targets are clipped to the joint limits and [0, 1]; a non-finite entry keeps the previous
         target."""
-        chex.assert_shape(target, (JOINT_DIM,))
+        check_array(target, "joint targets", shape=(JOINT_DIM,), dtype="float",
+                    hint=" = 7 arm joint targets (rad) + gripper (vmap for batches)")
         target = target.astype(jnp.float32)
         target = jnp.where(jnp.isfinite(target), target, state.joint_target)  # non-finite: hold the last target
         q_t = jnp.clip(target[:7], kin.Q_LOW, kin.Q_HIGH)
@@ -390,7 +395,8 @@ class Env:
     def executed_action(self, action: Float[Array, "7"]) -> Float[Array, "7"]:
         """The action as ``step`` executes it: non-finite entries zeroed, translation clipped per axis
         to ``max_translation``, rotation-vector norm capped at ``max_rotation``, gripper in [0, 1]."""
-        chex.assert_shape(action, (ACTION_DIM,))
+        check_array(action, "action", shape=(ACTION_DIM,), dtype="float",
+                    hint=" = (dx, dy, dz, droll, dpitch, dyaw, gripper) (vmap for batches)")
         cfg = self.cfg
         a = jnp.nan_to_num(action.astype(jnp.float32), nan=0.0, posinf=0.0, neginf=0.0)
         dp = jnp.clip(a[:3], -cfg.max_translation, cfg.max_translation)
