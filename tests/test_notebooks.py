@@ -1,4 +1,8 @@
-"""The jupytext notebooks execute top to bottom (tiny preset, short episodes)."""
+"""The jupytext notebooks execute top to bottom (tiny preset with random weights, short episodes).
+
+Each notebook reads its sizes from environment variables (``DREAMSTEER_PRESET``,
+``DREAMSTEER_NOTEBOOK_*``); the values below keep every notebook to one or two compiled programs.
+"""
 
 import runpy
 from pathlib import Path
@@ -6,14 +10,24 @@ from pathlib import Path
 import pytest
 
 NOTEBOOKS = sorted((Path(__file__).parent.parent / "notebooks").glob("*.py"))
+# Files each notebook must write (a notebook not listed must write at least one file).
+EXPECTED = {
+    "02_world_model.py": ("imagined_vs_real.png", "latent_mse.png"),
+    "03_steering.py": ("steering_step.png", "steering_scores.png", "steering_episode.gif", "episodes.png"),
+}
 
 
 @pytest.mark.parametrize("path", NOTEBOOKS, ids=[p.name for p in NOTEBOOKS])
 def test_notebook_runs(path, tmp_path, monkeypatch):
     monkeypatch.setenv("DREAMSTEER_PRESET", "tiny")
+    monkeypatch.delenv("DREAMSTEER_CHECKPOINTS", raising=False)  # tiny: random weights, never a bundle
     monkeypatch.setenv("DREAMSTEER_NOTEBOOK_OUT", str(tmp_path))
-    monkeypatch.setenv("DREAMSTEER_NOTEBOOK_STEPS", "12")
-    monkeypatch.setenv("DREAMSTEER_NOTEBOOK_TASKS", "policy_train")  # one scene: one env compile
+    monkeypatch.setenv("DREAMSTEER_NOTEBOOK_STEPS", "12")  # 01: expert steps; 03: 2 steering steps
+    monkeypatch.setenv("DREAMSTEER_NOTEBOOK_TASKS", "policy_train")  # 01: one scene, one env compile
+    monkeypatch.setenv("DREAMSTEER_NOTEBOOK_ADVANCE", "0")  # 02: imagine from the initial state
     monkeypatch.setenv("MPLBACKEND", "Agg")
     runpy.run_path(str(path), run_name="__main__")
-    assert any(tmp_path.iterdir()), f"{path.name} wrote no figures or videos"
+    written = {p.name for p in tmp_path.iterdir()}
+    assert written, f"{path.name} wrote no figures or videos"
+    missing = [f for f in EXPECTED.get(path.name, ()) if f not in written]
+    assert not missing, f"{path.name} did not write {missing} (wrote {sorted(written)})"

@@ -1,0 +1,148 @@
+# %% [markdown]
+# # 03 - Steering, opened up
+# One DreamSteer step taken apart: the candidate chunks (K policy samples + 8 primitives), the
+# world model's decoded imagination of each, the critic's scores, and the choice. Then short
+# closed-loop episodes, steered (`full`) and unsteered (`policy`) from the same initial scene, with
+# a video of the real view beside the imagined candidates at every steering step.
+#
+# Runs on CPU. By default it loads the bundled `sim` checkpoints; `DREAMSTEER_CHECKPOINTS=DIR`
+# points at another bundle and `DREAMSTEER_PRESET=tiny` uses tiny random weights (what the tests
+# execute). `DREAMSTEER_NOTEBOOK_STEPS` caps the control steps per episode (default 60; one
+# steering step every 5).
+
+# %%
+import dataclasses
+import os
+
+import jax
+import jax.numpy as jnp
+import matplotlib
+
+matplotlib.use(os.environ.get("MPLBACKEND", "Agg"))
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+
+from dreamsteer_jax.bundle import has_bundle, load_bundle, random_bundle  # noqa: E402
+from dreamsteer_jax.eval.closed_loop import run_episodes, summarize  # noqa: E402
+from dreamsteer_jax.eval.demo import steering_frames  # noqa: E402
+from dreamsteer_jax.eval.report import markdown_table  # noqa: E402
+from dreamsteer_jax.eval.video import upscale, write_video  # noqa: E402
+from dreamsteer_jax.models import text as text_lib  # noqa: E402
+from dreamsteer_jax.sim.env import make_env  # noqa: E402
+from dreamsteer_jax.steer.candidates import SOURCE_PRIMITIVE  # noqa: E402
+from dreamsteer_jax.steer.pipeline import make_steer, method  # noqa: E402
+from dreamsteer_jax.steer.primitives import PRIMITIVE_NAMES  # noqa: E402
+
+PRESET = os.environ.get("DREAMSTEER_PRESET", "sim")
+CHECKPOINTS = os.environ.get("DREAMSTEER_CHECKPOINTS") or None
+STEPS = int(os.environ.get("DREAMSTEER_NOTEBOOK_STEPS", 60))
+OUT = os.environ.get("DREAMSTEER_NOTEBOOK_OUT", "notebook_out")
+os.makedirs(OUT, exist_ok=True)
+
+if has_bundle(CHECKPOINTS, PRESET):
+    cfg, system, params = load_bundle(CHECKPOINTS, PRESET)
+    print(f"loaded the {PRESET} bundle from {CHECKPOINTS or 'the package'}")
+else:
+    cfg, system, params = random_bundle(PRESET)
+    print(f"no {PRESET} bundle: random weights (imagined frames are noise, scores meaningless)")
+env = make_env("heldout_ood", dataclasses.replace(cfg.env, episode_length=STEPS))
+tok = text_lib.Tokenizer.from_config(cfg.policy.text)
+
+# %% [markdown]
+# ## One steering step
+# `make_steer` builds the whole step (propose -> encode -> imagine -> decode -> score -> select) as
+# one pure function; `return_imagined=True` makes it hand back the decoded frames it scored. The
+# method's choices (which proposals, which selector) are traced flags, so `full`, `policy+steer`,
+# `random`, ... share this one compiled step.
+
+# %%
+steer_cfg = dataclasses.replace(cfg.steer, return_imagined=True)
+steer = jax.jit(make_steer(system, steer_cfg))
+state = jax.jit(env.reset)(jax.random.key(0))
+obs = jax.jit(env.observe)(state)
+instruction = env.instruction(state)
+tokens = jnp.asarray(tok.encode(instruction)[0])
+out = jax.device_get(steer(params, obs, tokens, jax.random.key(1), jnp.int32(steer_cfg.max_samples), method("full")[1]))
+print("instruction:", instruction)
+
+K = steer_cfg.max_samples
+
+
+def source_name(src: int) -> str:
+    return f"policy {src}" if src < SOURCE_PRIMITIVE else PRIMITIVE_NAMES[src - SOURCE_PRIMITIVE]
+
+
+names = [source_name(int(s)) for s in out.candidates.source]
+chosen = int(out.chosen)
+for i, (n, a, s) in enumerate(zip(names, out.candidates.actions, out.scores)):
+    mark = "  <- chosen" if i == chosen else ""
+    print(f"{i:2d} {n:14s} net dxyz {np.round(a[:, :3].sum(0), 3)} m  gripper {a[-1, 6]:.0f}  score {s:+.3f}{mark}")
+
+# %% [markdown]
+# ## What the world model imagined for each candidate
+# One row per candidate: the current frame, then decoded imagined frames of the scored (left)
+# view along the horizon. The score is the critic's pairwise progress summed over consecutive
+# imagined frames; the chosen row is framed in green.
+
+# %%
+H = steer_cfg.horizon
+cols = [0, 2, 4, 6, 8, H] if H >= 8 else list(range(H + 1))
+current = np.asarray(obs.images[steer_cfg.score_view])
+fig, axes = plt.subplots(len(names), len(cols), figsize=(1.2 * len(cols) + 1.0, 1.15 * len(names)), squeeze=False)
+for i, n in enumerate(names):
+    for j, t in enumerate(cols):
+        ax = axes[i, j]
+        ax.imshow(current if t == 0 else out.imagined[i, t - 1])
+        ax.set_xticks([])
+        ax.set_yticks([])
+        for side in ax.spines.values():
+            side.set_color("limegreen" if i == chosen else "0.6")
+            side.set_linewidth(3 if i == chosen else 0.5)
+        if i == 0:
+            ax.set_title("now" if t == 0 else f"t+{t}", fontsize=8)
+        if j == 0:
+            ax.set_ylabel(f"{n}\n{out.scores[i]:+.2f}", fontsize=6, rotation=0, ha="right", va="center")
+fig.tight_layout()
+fig.savefig(f"{OUT}/steering_step.png", dpi=110)
+
+# %%
+fig, ax = plt.subplots(figsize=(6, 2.6))
+colors = ["tab:blue" if i < K else "tab:orange" for i in range(len(names))]
+finite = np.where(np.isfinite(out.scores), out.scores, np.nan)
+ax.bar(range(len(names)), finite, color=colors, edgecolor=["limegreen" if i == chosen else "none" for i in range(len(names))],
+       linewidth=3)
+ax.set_xticks(range(len(names)), names, rotation=60, fontsize=7, ha="right")
+ax.set_ylabel("score (sum of pairwise progress)")
+ax.set_title("policy samples (blue), primitives (orange); chosen framed", fontsize=8)
+fig.tight_layout()
+fig.savefig(f"{OUT}/steering_scores.png", dpi=110)
+
+# %% [markdown]
+# ## Full episodes, steered vs unsteered
+# `eval.closed_loop.run_episodes` vmaps the episode (a `lax.scan` over steering steps, each
+# executing the first `execute_steps` actions of the chosen chunk) over environments; here two
+# environments from the same initial scene, one per method. `record=True` keeps the real frames and
+# the imagined candidates, from which `eval.demo.steering_frames` draws the video.
+
+# %%
+names_m = ["policy", "full"]
+res = run_episodes(env, system, params, steer_cfg, cfg.execute_steps, tok, [method(n)[1] for n in names_m], 2,
+                   seed=0, batch=2, record=True, rng_index=np.array([0, 0]))
+rows = [{"method": n, "success": bool(res.success[i]), "final_progress": round(float(res.final_progress[i]), 3),
+         "chosen": ", ".join(source_name(int(s)) for s in res.chosen_source[i])} for i, n in enumerate(names_m)]
+print(markdown_table(rows))
+print("full:", summarize(env, jax.tree.map(lambda x: x[1:], res))["chosen_source"])
+video = write_video(f"{OUT}/steering_episode.gif", steering_frames(res, 1, K), fps=2)
+print("video (real view | imagined candidates, chosen framed):", video)
+
+# %%
+fig, axes = plt.subplots(2, res.frames.shape[1], figsize=(1.3 * res.frames.shape[1], 3), squeeze=False)
+for r, n in enumerate(names_m):
+    for t in range(res.frames.shape[1]):
+        axes[r, t].imshow(upscale(res.frames[r, t], 2))
+        axes[r, t].axis("off")
+        if r == 0:
+            axes[r, t].set_title(f"step {t * cfg.execute_steps}", fontsize=7)
+    axes[r, 0].text(-0.1, 0.5, n, transform=axes[r, 0].transAxes, ha="right", va="center", fontsize=8)
+fig.tight_layout()
+fig.savefig(f"{OUT}/episodes.png", dpi=110)
