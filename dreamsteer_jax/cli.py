@@ -68,6 +68,10 @@ def eval(method: Method = "full", task: str = "heldout_ood", trials: int = 16, p
          checkpoints: Optional[str] = None, seed: int = 0, num_samples: int = 5, json: bool = False,
          out: Optional[str] = None) -> None:
     """Closed-loop episodes of one method on one task; per-object success with Wilson CIs."""
+    if trials < 1:
+        raise ValueError(f"eval --trials: expected >= 1, got {trials}")
+    if num_samples < 1:
+        raise ValueError(f"eval --num-samples: expected >= 1, got {num_samples}")
     from dreamsteer_jax.eval.closed_loop import evaluate_method
     from dreamsteer_jax.eval.report import print_rate_table
 

@@ -130,6 +130,19 @@ def load_shard(path: str | os.PathLike, name: str, mmap: bool = True) -> tuple[d
         f = d / f"{k}.npy"
         if not f.exists():
             raise FileNotFoundError(f"dataset shard '{d}': missing field file {f.name}")
-        arrays[k] = np.load(f, mmap_mode="r" if mmap else None)
-    meta = json.loads((d / "meta.json").read_text())
+        try:
+            arrays[k] = np.load(f, mmap_mode="r" if mmap else None)
+        except (ValueError, OSError, EOFError) as e:
+            raise ValueError(f"dataset shard '{d}': field file {f.name} is corrupt or truncated ({e})") from e
+    m = d / "meta.json"
+    if not m.exists():
+        raise FileNotFoundError(f"dataset shard '{d}': missing meta.json")
+    try:
+        meta = json.loads(m.read_text())
+    except json.JSONDecodeError as e:
+        raise ValueError(f"dataset shard '{d}': meta.json is not valid JSON ({e})") from e
+    n = arrays["valid"].shape[0]
+    if not isinstance(meta, list) or len(meta) != n:
+        got = len(meta) if isinstance(meta, list) else type(meta).__name__
+        raise ValueError(f"dataset shard '{d}': meta.json expected a list of {n} episode entries, got {got}")
     return arrays, meta

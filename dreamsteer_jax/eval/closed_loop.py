@@ -114,6 +114,8 @@ def run_episodes(env, system: SteerSystem, params: SteerParams, steer_cfg: Steer
     ``rng_index``: episode i uses episode key ``rng_index[i]`` (default i). Giving two methods the
     same indices runs them from identical initial scenes (paired comparison).
     """
+    if isinstance(num_episodes, bool) or not isinstance(num_episodes, (int, np.integer)) or num_episodes < 1:
+        raise ValueError(f"num_episodes: expected an int >= 1, got {num_episodes!r}")
     num_samples = steer_cfg.max_samples if num_samples is None else num_samples
     if not 1 <= num_samples <= steer_cfg.max_samples:
         raise ValueError(f"num_samples: expected in [1, {steer_cfg.max_samples}], got {num_samples}")

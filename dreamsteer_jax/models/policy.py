@@ -61,6 +61,7 @@ import jax.numpy as jnp
 from flax import nnx
 from jaxtyping import Array, Bool, Float, Int, PRNGKeyArray
 
+from dreamsteer_jax.checks import check_array
 from dreamsteer_jax.models import FunctionalModel
 from dreamsteer_jax.models import text as text_lib
 from dreamsteer_jax.models.encoders import (
@@ -187,6 +188,7 @@ def check_observation(obs: Observation, cfg: PolicyConfig) -> None:
             raise ValueError(f"obs.{name}: expected shape ({width},), got {getattr(x, 'shape', None)}")
         if not jnp.issubdtype(x.dtype, jnp.floating):
             raise TypeError(f"obs.{name}: expected a float dtype, got {x.dtype}")
+        check_array(x, f"obs.{name}", finite=True)  # concrete inputs only (no-op under jit)
 
 
 def proprio_vector(obs: Observation) -> Float[Array, "15"]:

@@ -202,6 +202,12 @@ def check_tokens(tokens, cfg: TextConfig, name: str = "instruction_tokens") -> N
         raise ValueError(f"{name}: expected shape ({cfg.max_len},), got {shape}")
     if not jnp.issubdtype(tokens.dtype, jnp.integer):
         raise TypeError(f"{name}: expected an integer dtype, got {tokens.dtype}")
+    if not isinstance(tokens, jax.core.Tracer):  # ids are clipped inside jit; reject them loudly outside
+        ids = np.asarray(tokens)
+        bad = (ids < 0) | (ids >= cfg.vocab_size)
+        if bad.any():
+            i = int(np.argmax(bad))
+            raise ValueError(f"{name}: expected ids in [0, {cfg.vocab_size}), got {int(ids[i])} at index {i}")
 
 
 class TextEncoder(nnx.Module):
