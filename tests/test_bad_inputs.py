@@ -546,7 +546,9 @@ def test_dataset_corrupt_files(tmp_path, dataset):
     (["train", "critic"], "critic"),
     (["eval", "--method", "best"], "best"),
     (["eval", "--trials", "many"], "many"),
-], ids=["train-unknown-model", "eval-unknown-method", "eval-trials-not-int"])
+    (["generate", "--kind", "random_walk"], "random_walk"),
+    (["demo", "--preset", "huge"], "huge"),
+], ids=["train-unknown-model", "eval-unknown-method", "eval-trials-not-int", "generate-unknown-kind", "demo-unknown-preset"])
 def test_cli_rejects_bad_choices_before_any_work(argv, needle, capsys):
     with pytest.raises(SystemExit) as e:
         cli_main(argv)
@@ -563,8 +565,11 @@ def test_cli_rejects_bad_choices_before_any_work(argv, needle, capsys):
     (["eval", "--preset", "tiny"], FileNotFoundError, r"checkpoint bundle '.*checkpoints/tiny': no bundle.json"),
     (["eval", "--trials", "0"], ValueError, r"eval --trials: expected >= 1, got 0"),
     (["eval", "--num-samples", "0"], ValueError, r"eval --num-samples: expected >= 1, got 0"),
+    (["generate", "--episodes", "0"], ValueError, r"generate: episodes and batch must be >= 1, got 0 and 64"),
+    (["generate", "--split", "nope", "--episodes", "1"], KeyError, r"unknown task 'nope'; valid tasks: policy_train"),
+    (["generate", "--objects", "/nonexistent/objects.yaml"], FileNotFoundError, r"objects file not found: /nonexistent/objects.yaml"),
 ], ids=["train-no-data", "train-missing-data", "train-steps-0", "train-wm-no-tokenizer", "eval-no-bundle",
-        "eval-trials-0", "eval-samples-0"])
+        "eval-trials-0", "eval-samples-0", "generate-episodes-0", "generate-unknown-split", "generate-missing-objects"])
 def test_cli_train_and_eval_errors(argv, err, message):
     with pytest.raises(err, match=message):
         cli_main(argv)
