@@ -387,7 +387,8 @@ BRICK = {"name": "brick", "shape": "box", "size": [0.02, 0.02, 0.02], "rgba": [1
      r"'brick': field 'splits' expected a list of split names from \['policy_train', "),
     ("shape.json", json.dumps({"objects": [{**BRICK, "shape": "torus"}]}), ValueError,
      r"'brick': field 'shape' expected one of \[.*'box'.*\], got 'torus'"),
-], ids=lambda x: x if isinstance(x, str) and x.endswith((".json", ".yaml")) else None)
+], ids=["missing", "empty", "bad-json", "bad-yaml", "not-a-mapping", "missing-field", "negative-mass", "rgba-range",
+        "too-wide", "unknown-split", "unknown-shape"])
 def test_objects_file_rejected(tmp_path, name, content, err, message):
     path = tmp_path / name
     if content is not None:
