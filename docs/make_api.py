@@ -68,8 +68,8 @@ def render_docstring(doc: str | None) -> str:
     out, literal_next = [], False
     for para in paragraphs:
         lines = para.splitlines()
-        structured = literal_next or any(ln[:1].isspace() for ln in lines) or any(
-            re.match(r"^\s*[-*] ", ln) for ln in lines[1:]) or any(ln.count("  ") >= 2 and ln.strip() != ln for ln in lines)
+        structured = (literal_next or any(ln[:1].isspace() for ln in lines)
+                      or any(re.match(r"^[-*] ", ln) for ln in lines))
         if structured:
             out.append("```text\n" + para.rstrip() + "\n```")
         else:
@@ -138,7 +138,12 @@ def _assigned_names(mod) -> set[str]:
         return set()
     names = set()
     for node in tree.body:
-        targets = node.targets if isinstance(node, ast.Assign) else [node.target] if isinstance(node, ast.AnnAssign) else []
+        if isinstance(node, ast.Assign):
+            targets = node.targets
+        elif isinstance(node, ast.AnnAssign):
+            targets = [node.target]
+        else:
+            continue
         for t in targets:
             for n in ast.walk(t):
                 if isinstance(n, ast.Name):
@@ -147,7 +152,8 @@ def _assigned_names(mod) -> set[str]:
 
 
 def _is_constant(name: str, obj) -> bool:
-    return name.isupper() and not name.startswith("_") and not (inspect.isclass(obj) or callable(obj) or inspect.ismodule(obj))
+    plain = not (inspect.isclass(obj) or callable(obj) or inspect.ismodule(obj))
+    return name.isupper() and not name.startswith("_") and plain
 
 
 def _constant_text(obj) -> str:

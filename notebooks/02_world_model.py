@@ -50,8 +50,8 @@ else:
     cfg, system, params = random_bundle(PRESET)
     print(f"no {PRESET} bundle: random weights (the imagined frames will be noise)")
 steer_cfg = cfg.steer
-n_params = {k: sum(x.size for x in jax.tree.leaves(getattr(params, k))) for k in ("vision", "world_model", "policy", "value")}
-print({k: f"{v / 1e6:.2f}M" for k, v in n_params.items()})
+for part in ("vision", "world_model", "policy", "value"):
+    print(f"{part:12s} {sum(x.size for x in jax.tree.leaves(getattr(params, part))) / 1e6:.2f}M parameters")
 
 # %% [markdown]
 # ## One state, a few candidate chunks
@@ -102,16 +102,18 @@ def candidate_name(i: int) -> str:
 def imagine_and_compare(params, state, tokens, rng):
     obs = env.observe(state)
     chunks = system.policy.sample(params.policy, obs, tokens, rng, steer_cfg.max_samples)
+    gripper_now = gripper_command_of(obs.gripper_width, steer_cfg.open_width)
     cands = build_candidates(chunks, jnp.int32(steer_cfg.max_samples), jnp.asarray(True), jnp.asarray(True),
-                             steer_cfg.primitive_displacement, gripper_command_of(obs.gripper_width, steer_cfg.open_width))
+                             steer_cfg.primitive_displacement, gripper_now)
     actions = cands.actions[jnp.asarray(SHOW)]  # [C, H, 7]
     z0 = system.vision.encode(params.vision, obs.images)  # [V, P, Dx]
     z_hat = imagine_latents(system, params, obs, z0, actions)  # [C, H, V, P, Dx]
     imagined = decode_view(system, params, z_hat, steer_cfg.score_view)  # [C, H, h, w, 3]
     real_images, progress = true_rollouts(env, state, actions)  # [C, H, V, h, w, 3], [C, H]
     z_true = jax.vmap(jax.vmap(lambda im: system.vision.encode(params.vision, im)))(real_images)
-    w = obs.view_mask.astype(jnp.float32)[None, None, :, None, None]
-    mse = lambda z: jnp.sum((z - z_true) ** 2 * w, axis=(2, 3, 4)) / (jnp.sum(w) * z0.shape[1] * z0.shape[2])  # noqa: E731
+    w = obs.view_mask.astype(jnp.float32)[None, None, :, None, None]  # rendered views only
+    denom = jnp.sum(w) * z0.shape[1] * z0.shape[2]
+    mse = lambda z: jnp.sum((z - z_true) ** 2 * w, axis=(2, 3, 4)) / denom  # noqa: E731
     return dict(
         actions=actions, current=obs.images[steer_cfg.score_view], real=real_images[:, :, steer_cfg.score_view],
         imagined=imagined, mse_world_model=mse(z_hat), mse_copy_last=mse(jnp.broadcast_to(z0, z_true.shape)),
@@ -152,9 +154,11 @@ fig.savefig(f"{OUT}/imagined_vs_real.png", dpi=110)
 
 # %% [markdown]
 # ## Latent error per rollout step
-# Mean over the shown candidates. The world model should stay below the copy-last-frame baseline,
-# with error growing gradually over the horizon (the paper's observation on unseen clips);
-# `experiments/imagination_quality.py` measures the same over hundreds of held-out states.
+# Mean (and spread) over the shown candidates. A world model that has learned what the actions do
+# stays below the copy-last-frame baseline, its error growing gradually over the horizon (the
+# paper's observation on unseen clips). Six chunks from one state are a glimpse, not a measurement:
+# `experiments/imagination_quality.py` measures the same over hundreds of held-out states
+# (`results/wm_quality.json`).
 
 # %%
 steps = np.arange(1, H + 1)

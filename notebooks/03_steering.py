@@ -58,8 +58,15 @@ tok = text_lib.Tokenizer.from_config(cfg.policy.text)
 # %%
 steer_cfg = dataclasses.replace(cfg.steer, return_imagined=True)
 steer = jax.jit(make_steer(system, steer_cfg))
-state = jax.jit(env.reset)(jax.random.key(0))
-obs = jax.jit(env.observe)(state)
+
+
+@jax.jit
+def start(rng):
+    state = env.reset(rng)
+    return state, env.observe(state)
+
+
+state, obs = start(jax.random.key(0))
 instruction = env.instruction(state)
 tokens = jnp.asarray(tok.encode(instruction)[0])
 out = jax.device_get(steer(params, obs, tokens, jax.random.key(1), jnp.int32(steer_cfg.max_samples), method("full")[1]))
@@ -109,11 +116,12 @@ fig.savefig(f"{OUT}/steering_step.png", dpi=110)
 fig, ax = plt.subplots(figsize=(6, 2.6))
 colors = ["tab:blue" if i < K else "tab:orange" for i in range(len(names))]
 finite = np.where(np.isfinite(out.scores), out.scores, np.nan)
-ax.bar(range(len(names)), finite, color=colors, edgecolor=["limegreen" if i == chosen else "none" for i in range(len(names))],
-       linewidth=3)
+edges = ["limegreen" if i == chosen else "none" for i in range(len(names))]
+ax.bar(range(len(names)), finite, color=colors, edgecolor=edges, linewidth=3)
 ax.set_xticks(range(len(names)), names, rotation=60, fontsize=7, ha="right")
-ax.set_ylabel("score (sum of pairwise progress)")
-ax.set_title("policy samples (blue), primitives (orange); chosen framed", fontsize=8)
+ax.set_ylabel("score")
+ax.set_title("summed pairwise progress of each imagined future:\n"
+             "policy samples (blue), primitives (orange), chosen framed", fontsize=7)
 fig.tight_layout()
 fig.savefig(f"{OUT}/steering_scores.png", dpi=110)
 

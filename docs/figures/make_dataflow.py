@@ -61,13 +61,16 @@ def draw(preset: str, out: Path) -> Path:
         ("text", 1.5, 1.0, "instruction (host)", "models.text.Tokenizer.encode", f"tokens i32[{s['L']}]"),
         ("pol", 5.1, 2.6, f"policy: K={s['K']} samples", "models.policy.FlowPolicy.sample",
          f"joint chunks [{s['K']},{s['H'] + 1},{s['J']}]"),
-        ("fk", 8.7, 2.6, "forward kinematics", "sim.kinematics.joint_chunk_to_deltas", f"deltas [{s['K']},{s['H']},{s['A']}]"),
-        ("prim", 8.7, 1.0, f"{s['NP']} primitives", "steer.primitives.primitive_chunks", f"[{s['NP']},{s['H']},{s['A']}]"),
+        ("fk", 8.7, 2.6, "forward kinematics", "sim.kinematics.joint_chunk_to_deltas",
+         f"deltas [{s['K']},{s['H']},{s['A']}]"),
+        ("prim", 8.7, 1.0, f"{s['NP']} primitives", "steer.primitives.primitive_chunks",
+         f"[{s['NP']},{s['H']},{s['A']}]"),
         ("cand", 12.3, 2.6, "candidates + mask", "steer.candidates.build_candidates",
          f"a[{s['C']},{s['H']},{s['A']}] valid[{s['C']}]"),
         ("wm", 12.3, 4.3, f"imagine x{s['C']} (vmap)", "models.world_model.rollout_candidates",
          f"z_hat[{s['C']},{s['H']},{s['V']},{s['P']},{s['Dx']}]"),
-        ("dec", 15.9, 4.3, f"decode {s['view']} view", "steer.pipeline.decode_view", f"o_hat u8[{s['C']},{s['H']},{s['h']},{s['w']},3]"),
+        ("dec", 15.9, 4.3, f"decode {s['view']} view", "steer.pipeline.decode_view",
+         f"o_hat u8[{s['C']},{s['H']},{s['h']},{s['w']},3]"),
         ("val", 15.9, 2.6, "score: pairwise progress", "models.value.ValueCritic.trajectory_score",
          f"sum_j V(o[j-1], o[j], tokens) [{s['C']}]"),
         ("sel", 15.9, 1.0, "select argmax", "steer.selectors.argmax_select", f"a* [{s['H']},{s['A']}]"),
@@ -83,8 +86,9 @@ def draw(preset: str, out: Path) -> Path:
     ax.axis("off")
     bw, bh = 3.0, 1.05
     centre = {}
-    colors = {"env": "#dbe9f6", "text": "#dbe9f6", "pol": "#fde8c8", "fk": "#fde8c8", "prim": "#fde8c8", "cand": "#fde8c8",
-              "enc": "#e3f1dc", "wm": "#e3f1dc", "dec": "#e3f1dc", "val": "#f3dcef", "sel": "#f3dcef"}
+    blue, orange, green, pink = "#dbe9f6", "#fde8c8", "#e3f1dc", "#f3dcef"  # env / proposals / imagination / scoring
+    colors = {"env": blue, "text": blue, "pol": orange, "fk": orange, "prim": orange, "cand": orange,
+              "enc": green, "wm": green, "dec": green, "val": pink, "sel": pink}
     # one jax.jit: everything but the environment and the host-side tokenizer
     ax.add_patch(FancyBboxPatch((3.45, 0.3), 14.1, 4.75, boxstyle="round,pad=0.05,rounding_size=0.15",
                                 fill=False, ls="--", lw=1.3, ec="0.35"))
