@@ -199,11 +199,12 @@ class TorchWorldModel(torch.nn.Module):
     def _step(self, z, t, slot, ring_pos, rings_k, rings_v, cross_k, cross_v, key_mask, vmask):
         """One imagined frame for all candidates. z [C, V, P, Dx]; t, slot: int64 tensors [1];
         ring_pos [S] already holding t at slot; rings_*: lists of [C, N, S, heads, Dh] (written in
-        place); cross_*: lists of [C, A, heads, Dh] at time t. Returns the next z."""
+        place); cross_*: lists of [C, A, heads, Dh] at time t; key_mask: bool [N] or None (all
+        views present). Returns the next z."""
         n_c = z.shape[0]
         x = self._linear(z * vmask, self.vis_in) + self.view_embed[None, :, None, :]
         x = x.reshape(n_c, self.n, self.d)
-        spatial_mask = key_mask[None, None, None, :]
+        spatial_mask = None if key_mask is None else key_mask[None, None, None, :]
         band = (ring_pos <= t) & (ring_pos > t - self.cfg.context) & (ring_pos >= 0)
         temporal_mask = band[None, None, None, :]
         cos_t, sin_t = _rope_angles(t[:, None], self.dh, self.cfg.rope_base)  # [1, Dh/2]
@@ -245,7 +246,10 @@ class TorchWorldModel(torch.nn.Module):
         rings_k = [torch.zeros(ring_shape, dtype=self.dtype, device=self.device) for _ in range(cfg.layers)]
         rings_v = [torch.zeros(ring_shape, dtype=self.dtype, device=self.device) for _ in range(cfg.layers)]
         ring_pos = torch.full((s,), -1, dtype=torch.int64, device=self.device)
-        key_mask = view_mask.to(self.device).repeat_interleave(cfg.num_patches)
+        # all views present (known on the host): no mask, so SDPA may pick its flash kernel (a mask
+        # forces the memory-efficient or math kernel); the JAX side gets the same effect from
+        # cuDNN's sequence lengths
+        key_mask = None if bool(view_mask.all()) else view_mask.to(self.device).repeat_interleave(cfg.num_patches)
         vmask = view_mask.to(self.device, self.dtype)[None, :, None, None]
         z = z_ctx.to(self.device, self.dtype).expand(n_c, *z_ctx.shape[1:]).contiguous()
         outs = []

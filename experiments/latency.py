@@ -32,6 +32,8 @@ import time
 import numpy as np
 import tyro
 
+STAGES = ("policy_sample", "encode", "rollout", "decode", "value", "select", "steer_step")
+
 
 @dataclasses.dataclass(frozen=True)
 class Args:
@@ -43,7 +45,7 @@ class Args:
     envs: tuple[int, ...] = (64, 256, 1024)
     episode_length: int | None = None  # control steps per episode (default: the preset's)
     episode_repeats: int = 1  # timed closed-loop runs per batch size (after the compiling one)
-    skip_stages: bool = False
+    stages: tuple[str, ...] = STAGES  # which of STAGES to time (empty: closed loop only)
     seed: int = 0
     results: str = "results"
 
@@ -103,7 +105,7 @@ def stage_rows(args: Args, cfg, system, params, env, tokenizer) -> list[dict]:
     value = jax.jit(lambda params, clips, tokens: jax.vmap(system.value.trajectory_score, in_axes=(None, 0, None))(
         params.value, clips, tokens))
     select = jax.jit(lambda scores, valid, rng: select_by_index(meth.selector, scores, valid, rng))
-    steer = jax.jit(pl.make_steer(system, steer_cfg))
+    steer = jax.jit(pl.make_steer(system, steer_cfg))  # compiled only when timed (lazy)
 
     cands = propose(params, obs, tokens, rng)
     z0 = encode(params, obs.images)
@@ -121,6 +123,8 @@ def stage_rows(args: Args, cfg, system, params, env, tokenizer) -> list[dict]:
     ]
     rows = []
     for name, fn in stages:
+        if name not in args.stages:
+            continue
         t, _ = timed(fn, args.calls, args.warmup)
         rows.append({"variant": name, "stage": name, "candidates": steer_cfg.num_candidates, **t})
         print(f"{name:>14}: median {t['median_ms']:.3f} ms, p90 {t['p90_ms']:.3f} ms (first call {t['first_call_s']:.1f} s)",
@@ -166,6 +170,9 @@ def main(args: Args) -> None:
     from dreamsteer_jax.models import text as text_lib
     from dreamsteer_jax.sim.env import make_env
 
+    unknown = sorted(set(args.stages) - set(STAGES))
+    if unknown:
+        raise ValueError(f"--stages: unknown {unknown}; valid: {list(STAGES)}")
     t_start = time.time()
     if args.checkpoints:
         cfg, system, params = load_bundle(args.checkpoints, args.preset)
@@ -191,7 +198,7 @@ def main(args: Args) -> None:
                       run_meta("latency", args.preset, args.seed, time.time() - t_start, config=dataclasses.asdict(args)),
                       args.results, columns=cols)
 
-    if not args.skip_stages:
+    if args.stages:
         rows += stage_rows(args, cfg, system, params, env, tokenizer)
         save()
     for envs in args.envs:

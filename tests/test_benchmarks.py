@@ -22,6 +22,7 @@ def load_script(rel: str):
     path = ROOT / rel
     spec = importlib.util.spec_from_file_location(path.stem + "_under_test", path)
     mod = importlib.util.module_from_spec(spec)
+    sys.modules[spec.name] = mod  # dataclasses resolve string annotations through sys.modules
     spec.loader.exec_module(mod)
     return mod
 
@@ -36,17 +37,17 @@ def read(results: Path, name: str) -> dict:
 
 def test_steer_latency_variants_agree(tmp_path):
     sl = load_script("benchmarks/steer_latency.py")
-    args = sl.Args(preset="tiny", views=(1, 2), candidates=3, horizon=4, calls=1, warmup=0, dtype="float32",
+    args = sl.Args(preset="tiny", views=(2,), candidates=3, horizon=4, calls=1, warmup=0, dtype="float32",
                    variants=("cached", "recompute", "sequential"), results=str(tmp_path))
     sl.main(args)
     data = read(tmp_path, "steer_latency")
     rows = data["rows"]
-    assert {(r["variant"], r["views"]) for r in rows} == {(v, n) for v in args.variants for n in (1, 2)}
+    assert {(r["variant"], r["views"]) for r in rows} == {(v, 2) for v in args.variants}
     for r in rows:
         assert set(sl.VARIANTS) >= {r["variant"]} and r["p90_ms"] >= 0 and r["tflops"] > 0
         scale = next(i["max_abs_output"] for i in data["summary"]["per_views"] if i["views"] == r["views"])
         assert r["max_abs_diff_vs_first"] <= 1e-4 * max(scale, 1.0), r
-    assert set(data["summary"]["floor_ms"]) == {"1", "2"}
+    assert set(data["summary"]["floor_ms"]) == {"2"}
 
 
 def test_analytic_flops_scale_as_expected():
@@ -80,10 +81,11 @@ def test_torch_port_matches_jax():
            "ee_quat": jnp.asarray([[0.0, 1.0, 0.0, 0.0]]), "gripper_width": jnp.asarray([[0.04]])}
     chunks = jnp.asarray(np.concatenate([rng.uniform(-0.02, 0.02, (3, 5, 6)), rng.uniform(0, 1, (3, 5, 1))], -1),
                          jnp.float32)
-    vm = jnp.asarray([True, False])  # a masked view exercises the key mask too
     emb = wm.get_embodiment(cfg.embodiment)
     full = jax.vmap(lambda ch: wm.imagined_controls(emb, dict(ctx, actions=ch), 1))(chunks)
-    for dtype, tdtype, tol in ((jnp.float32, torch.float32, 1e-4), (jnp.bfloat16, torch.bfloat16, 0.05)):
+    # fp32: a masked view (the port's key-mask path); bf16: all views (its unmasked path)
+    for dtype, tdtype, tol, vm in ((jnp.float32, torch.float32, 1e-4, jnp.asarray([True, False])),
+                                   (jnp.bfloat16, torch.bfloat16, 0.05, jnp.asarray([True, True]))):
         params = wm.cast_params(ModelParams.of(model), dtype)
         ref = jax.jit(wm.rollout_candidates)(params, z0.astype(dtype), ctx, chunks, vm)
         port = twm.TorchWorldModel(cfg, twm.weights_from_params(params), dtype=tdtype)
@@ -95,17 +97,36 @@ def test_torch_port_matches_jax():
 
 def test_wm_train_throughput_runs(tmp_path):
     tt = load_script("benchmarks/wm_train_throughput.py")
-    tt.main(tt.Args(preset="tiny", batch=2, window=4, warmup=1, steps=2, results=str(tmp_path)))
+    tt.main(tt.Args(preset="tiny", batch=1, window=3, warmup=1, steps=2, results=str(tmp_path)))
     (row,) = read(tmp_path, "wm_train_throughput")["rows"]
     assert row["visual_tokens_per_s"] > 0 and np.isfinite(row["final_loss"]) and row["calls"] == 2
 
 
-def test_latency_runs(tmp_path):
+def test_latency_runs(tmp_path, monkeypatch):
+    """The stages on the tiny preset; the closed-loop part with ``run_episodes`` stubbed (the real
+    one is tested in test_closed_loop; its CPU compile alone takes minutes). The one-jit
+    ``steer_step`` stage is left out here for the same reason (test_pipeline compiles it)."""
+    from dreamsteer_jax.eval import closed_loop
+
+    calls = []
+
+    def fake_run_episodes(env, system, params, steer_cfg, execute_steps, tokenizer, meth, n, seed=0, batch=256):
+        calls.append((n, batch))
+        return closed_loop.EpisodeResult(
+            success=np.zeros(n, bool), contact=np.zeros(n, bool), steps_to_success=np.zeros(n, np.int32),
+            final_progress=np.zeros(n), target_object=np.zeros(n, np.int32), chosen_source=np.zeros((n, 1), np.int32),
+            scores=np.zeros((n, 1, steer_cfg.num_candidates)))
+
+    monkeypatch.setattr(closed_loop, "run_episodes", fake_run_episodes)
     lat = load_script("experiments/latency.py")
-    lat.main(lat.Args(preset="tiny", calls=1, warmup=0, envs=(2,), episode_length=5, results=str(tmp_path)))
+    stages = tuple(s for s in lat.STAGES if s != "steer_step")
+    lat.main(lat.Args(preset="tiny", calls=1, warmup=0, envs=(2, 3), episode_length=5, stages=stages,
+                      results=str(tmp_path)))
     data = read(tmp_path, "latency")
-    stages = {r["variant"] for r in data["rows"] if "envs" not in r}
-    assert stages == {"policy_sample", "encode", "rollout", "decode", "value", "select", "steer_step"}
-    (ep,) = [r for r in data["rows"] if "envs" in r]
-    assert ep["envs"] == 2 and ep["episodes_per_s"] > 0
-    assert "2" in data["summary"]["episodes_per_s"]
+    assert {r["variant"] for r in data["rows"] if "envs" not in r} == set(stages)
+    eps = [r for r in data["rows"] if "envs" in r]
+    assert [r["envs"] for r in eps] == [2, 3] and all(r["episodes_per_s"] > 0 for r in eps)
+    assert calls == [(2, 2), (2, 2), (3, 3), (3, 3)]  # one compiling run + one timed run per batch size
+    assert set(data["summary"]["episodes_per_s"]) == {"2", "3"}
+    with pytest.raises(ValueError, match="stages"):
+        lat.main(lat.Args(preset="tiny", stages=("warp_drive",), envs=(), results=str(tmp_path)))

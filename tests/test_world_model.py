@@ -93,7 +93,9 @@ def test_causality(params, fns, t, seed):
     assert not np.allclose(out[t + 1 :], out2[t + 1 :], atol=1e-3)
 
 
-@pytest.mark.parametrize("tctx,h", [(1, 4), (4, 9)])  # 4 + 9 - 1 = 12 frames > T_c = 8: the ring wraps
+# (4, 9): 4 + 9 - 1 = 12 frames > T_c = 8, the ring wraps while stepping; (10, 2): 9 context frames
+# > 8 slots, it wraps during the prefill already
+@pytest.mark.parametrize("tctx,h", [(1, 4), (4, 9), (10, 2)])
 @given(seed=st.integers(0, 10_000))
 @settings(max_examples=4, deadline=None)
 def test_cached_rollout_equals_recompute(params, fns, tctx, h, seed):
