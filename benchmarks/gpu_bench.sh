@@ -1,4 +1,6 @@
-# The speed benchmarks on one GPU, in about 400 s of wall time including compiles.
+# The speed benchmarks on one GPU, in about 420 s of wall time including compiles (each stage is cut
+# at its limit; on a fresh machine the compiles alone may not leave time for everything: then the
+# results files say what was measured and bench_log.txt where it stopped).
 #
 #   . experiments/gpu/setup.sh && bash benchmarks/gpu_bench.sh "$OUT/results"
 #
@@ -7,7 +9,8 @@
 # and bench_log.txt (everything printed). Each stage runs under `timeout`; a stage cut short keeps the
 # results it wrote so far (steer_latency after each view count, latency after each measurement).
 # Knobs (environment): T_STEER T_LATENCY T_TRAIN (s), STEER_VIEWS, STEER_CALLS, STEER_VARIANTS,
-# LAT_ENVS, LAT_EPISODE_LENGTH, TRAIN_BATCH, EXTRA_STEER / EXTRA_LATENCY / EXTRA_TRAIN (more flags).
+# LAT_ENVS, LAT_EPISODE_LENGTH, TRAIN_BATCH, EXTRA_STEER / EXTRA_LATENCY / EXTRA_TRAIN (more flags),
+# STEER_PRESET / LAT_PRESET / TRAIN_PRESET (smoke test on CPU: all "tiny").
 set -o pipefail
 R=${1:-/tmp/results}
 mkdir -p "$R"
@@ -26,12 +29,12 @@ stage() {  # stage NAME LIMIT_S CMD...
 python3 -c "import jax; print('jax', jax.__version__, jax.devices())" 2>&1 | tee -a "$LOG"
 python3 -c "import torch; print('torch', torch.__version__, 'cuda', torch.cuda.is_available())" 2>&1 | tail -1 | tee -a "$LOG"
 
-stage steer_latency "${T_STEER:-200}" python3 benchmarks/steer_latency.py --preset paper \
-  --views ${STEER_VIEWS:-1 2} --calls "${STEER_CALLS:-30}" --variants ${STEER_VARIANTS:-cached recompute sequential torch} \
+stage steer_latency "${T_STEER:-260}" python3 benchmarks/steer_latency.py --preset "${STEER_PRESET:-paper}" \
+  --views ${STEER_VIEWS:-1 2} --calls "${STEER_CALLS:-30}" --variants ${STEER_VARIANTS:-cached sequential torch recompute} \
   --results "$R" ${EXTRA_STEER:-}
-stage latency "${T_LATENCY:-130}" python3 experiments/latency.py --preset sim --envs ${LAT_ENVS:-64 256 1024} \
+stage latency "${T_LATENCY:-90}" python3 experiments/latency.py --preset "${LAT_PRESET:-sim}" --envs ${LAT_ENVS:-64 256 1024} \
   --episode-length "${LAT_EPISODE_LENGTH:-20}" --results "$R" ${EXTRA_LATENCY:-}
-stage wm_train_throughput "${T_TRAIN:-80}" python3 benchmarks/wm_train_throughput.py --preset paper \
+stage wm_train_throughput "${T_TRAIN:-70}" python3 benchmarks/wm_train_throughput.py --preset "${TRAIN_PRESET:-paper}" \
   --batch "${TRAIN_BATCH:-4}" --results "$R" ${EXTRA_TRAIN:-}
 say "done; files in $R:"
 ls -la "$R" | tee -a "$LOG"

@@ -104,7 +104,8 @@ def make_model(args: Args, views: int):
     return cfg, params, z0, ctx, chunks, view_mask, full
 
 
-def run_views(args: Args, views: int) -> tuple[list[dict], dict]:
+def run_views(args: Args, views: int, save=lambda rows, info: None) -> tuple[list[dict], dict]:
+    """All variants at one view count; ``save(rows, info)`` after each measured variant."""
     import jax
     import jax.numpy as jnp
 
@@ -142,8 +143,17 @@ def run_views(args: Args, views: int) -> tuple[list[dict], dict]:
 
     rows, outs = [], {}
     ref = None
-    for variant in args.variants:
+    info = {"views": views, "tokens_per_frame": cfg.num_tokens, "floor_ms": floor_ms,
+            "gflop": {k: v / 1e9 for k, v in flops.items()}, "hlo_cached": hlo_stats(hlo)}
+    print(f"cached HLO: {info['hlo_cached']}", flush=True)
+    for variant in args.variants:  # in the order given (gpu_bench puts the slow recompute last)
         if variant == "torch":
+            row, note = _torch_variant(args, cfg, params, z0, full, view_mask, outs.get("cached"), flops["cached"],
+                                       floor_ms, views)
+            info["torch"] = note
+            if row is not None:
+                rows.append(row)
+            save(rows, info)
             continue
         if variant not in fns:
             raise ValueError(f"--variants: unknown {variant!r}; valid: {VARIANTS}")
@@ -161,17 +171,8 @@ def run_views(args: Args, views: int) -> tuple[list[dict], dict]:
         print(f"{variant:>10}: median {rows[-1]['median_ms']:.2f} ms, p90 {rows[-1]['p90_ms']:.2f} ms, "
               f"{rows[-1]['tflops']:.4g} TFLOP/s, first call {first:.1f} s, max |diff| vs {args.variants[0]} "
               f"{rows[-1]['max_abs_diff_vs_first']:.3g}", flush=True)
-    scale = float(np.max(np.abs(ref))) if ref is not None else 1.0
-    info = {"views": views, "tokens_per_frame": cfg.num_tokens, "floor_ms": floor_ms,
-            "gflop": {k: v / 1e9 for k, v in flops.items()}, "max_abs_output": scale, "hlo_cached": hlo_stats(hlo)}
-    print(f"cached HLO: {info['hlo_cached']}", flush=True)
-
-    if "torch" in args.variants:
-        row, note = _torch_variant(args, cfg, params, z0, full, view_mask, outs.get("cached"), flops["cached"],
-                                   floor_ms, views)
-        info["torch"] = note
-        if row is not None:
-            rows.append(row)
+        info["max_abs_output"] = float(np.max(np.abs(ref)))
+        save(rows, info)
     return rows, info
 
 
@@ -282,15 +283,19 @@ def main(args: Args) -> None:
     notes = ("TFLOP/s: each variant's own analytic FLOPs / median; pct_of_floor: (cached FLOPs / peak) / median. "
              f"Peak {args.peak_tflops:.0f} TFLOP/s dense bf16 (H100 SXM; H200 the same).")
     rows, infos = [], []
-    for views in args.views:  # results rewritten after each view count: a run cut short keeps them
-        r, info = run_views(args, views)
-        rows += r
-        infos.append(info)
-        summary = summarize(rows, infos, args)
-        write_results("steer_latency", rows, summary,
+
+    def save(view_rows, view_info):  # rewritten after every variant: a run cut short keeps what it measured
+        all_rows, all_infos = rows + view_rows, infos + [view_info]
+        write_results("steer_latency", all_rows, summarize(all_rows, all_infos, args),
                       run_meta("steer_latency", args.preset, args.seed, time.time() - t_start,
                                config=dataclasses.asdict(args)),
                       args.results, columns=cols, notes=notes)
+
+    for views in args.views:
+        r, info = run_views(args, views, save)
+        rows += r
+        infos.append(info)
+    summary = summarize(rows, infos, args)
     print("\n" + markdown_table(rows, cols))
     print(f"floor: cached FLOPs / {args.peak_tflops:.0f} TFLOP/s = "
           + ", ".join(f"{k} view(s) {v:.1f} ms" for k, v in summary["floor_ms"].items()))

@@ -68,8 +68,9 @@ def timed(fn, calls: int, warmup: int) -> tuple[dict, float]:
             "first_call_s": first}, first
 
 
-def stage_rows(args: Args, cfg, system, params, env, tokenizer) -> list[dict]:
-    """Per-stage and end-to-end timings of one steering step."""
+def stage_rows(args: Args, cfg, system, params, env, tokenizer, rows: list[dict], save) -> list[dict]:
+    """Per-stage and end-to-end timings of one steering step, appended to ``rows`` (``save()``
+    after each)."""
     import jax
     import jax.numpy as jnp
 
@@ -121,7 +122,6 @@ def stage_rows(args: Args, cfg, system, params, env, tokenizer) -> list[dict]:
         ("select", lambda: select(scores, cands.valid, rng)),
         ("steer_step", lambda: steer(params, obs, tokens, rng, k, meth)),
     ]
-    rows = []
     for name, fn in stages:
         if name not in args.stages:
             continue
@@ -129,6 +129,7 @@ def stage_rows(args: Args, cfg, system, params, env, tokenizer) -> list[dict]:
         rows.append({"variant": name, "stage": name, "candidates": steer_cfg.num_candidates, **t})
         print(f"{name:>14}: median {t['median_ms']:.3f} ms, p90 {t['p90_ms']:.3f} ms (first call {t['first_call_s']:.1f} s)",
               flush=True)
+        save()
     return rows
 
 
@@ -199,8 +200,7 @@ def main(args: Args) -> None:
                       args.results, columns=cols)
 
     if args.stages:
-        rows += stage_rows(args, cfg, system, params, env, tokenizer)
-        save()
+        stage_rows(args, cfg, system, params, env, tokenizer, rows, save)
     for envs in args.envs:
         rows.append(episode_row(args, cfg, system, params, env, tokenizer, envs))
         save()

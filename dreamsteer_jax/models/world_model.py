@@ -76,7 +76,7 @@ class WorldModelConfig:
     control_hidden: int = 64
     embodiment: str = "franka"
     rope_base: float = 10_000.0
-    attention_impl: str | None = None  # None: XLA; "cudnn": fused kernel (NVIDIA GPU, bf16 only)
+    attention_impl: str | None = None  # None: XLA; "cudnn": fused kernel where it applies (attention.use_cudnn)
 
     def __post_init__(self):
         for f in ("num_views", "grid", "latent_dim", "d_model", "layers", "heads", "context", "control_dim"):
@@ -116,9 +116,10 @@ PRESETS: dict[str, WorldModelConfig] = {
     "sim": WorldModelConfig(
         num_views=3, grid=8, latent_dim=64, d_model=256, layers=4, heads=8, context=16, control_hidden=128
     ),
+    # the paper's sizes (method.md); cuDNN attention where it applies (bf16 on an NVIDIA GPU)
     "paper": WorldModelConfig(
         num_views=3, grid=16, latent_dim=1024, d_model=1536, layers=8, heads=24, context=16, control_dim=16,
-        control_hidden=256,
+        control_hidden=256, attention_impl="cudnn",
     ),
 }
 
