@@ -53,6 +53,7 @@ class Args:
     torch_compile: bool = True
     torch_mode: str | None = None  # torch.compile mode (None = default; e.g. "max-autotune-no-cudagraphs")
     dump_hlo: bool = False  # write the cached variant's optimised HLO next to the results
+    profile: str | None = None  # folder for a jax.profiler trace of 3 cached calls per view count
     check_tol: float = 0.05  # agreement check: max |diff| <= tol * max |cached|
     out_scale: float = 0.1  # random output head: the untrained zero head would predict "no change"
     seed: int = 0
@@ -166,6 +167,10 @@ def run_views(args: Args, views: int, save=lambda rows, info: None) -> tuple[lis
         if ref is None:
             ref = outs[variant]
         times = time_calls(fns[variant], args.calls, args.warmup, sync)
+        if variant == "cached" and args.profile:
+            with jax.profiler.trace(str(Path(args.profile) / f"cached_{views}view")):
+                for _ in range(3):
+                    sync(fns[variant]())
         rows.append(_row(variant, views, times, flops.get(variant, flops["cached"]), floor_ms, args, first))
         rows[-1]["max_abs_diff_vs_first"] = float(np.max(np.abs(outs[variant] - ref)))
         print(f"{variant:>10}: median {rows[-1]['median_ms']:.2f} ms, p90 {rows[-1]['p90_ms']:.2f} ms, "
