@@ -48,7 +48,7 @@ class Args:
     warmup: int = 3
     variants: tuple[str, ...] = VARIANTS
     dtype: str = "bfloat16"
-    attention: str = "cudnn"  # world-model attention_impl: cuDNN where it applies (GPU, bf16), else XLA
+    attention: str = "cudnn"  # world-model attention_impl ("cudnn" where it applies, else XLA; "xla")
     peak_tflops: float = 989.0  # dense bf16 peak of the card (H100 SXM / H200)
     torch_compile: bool = True
     torch_mode: str | None = None  # torch.compile mode (None = default; e.g. "max-autotune-no-cudagraphs")
@@ -144,7 +144,7 @@ def run_views(args: Args, views: int, save=lambda rows, info: None) -> tuple[lis
 
     rows, outs = [], {}
     ref = None
-    info = {"views": views, "tokens_per_frame": cfg.num_tokens, "floor_ms": floor_ms,
+    info = {"views": views, "tokens_per_frame": cfg.num_tokens, "floor_ms": floor_ms, "attention": args.attention,
             "gflop": {k: v / 1e9 for k, v in flops.items()}, "hlo_cached": hlo_stats(hlo)}
     print(f"cached HLO: {info['hlo_cached']}", flush=True)
     for variant in args.variants:  # in the order given (gpu_bench puts the slow recompute last)
@@ -297,7 +297,15 @@ def main(args: Args) -> None:
                       args.results, columns=cols, notes=notes)
 
     for views in args.views:
-        r, info = run_views(args, views, save)
+        try:
+            r, info = run_views(args, views, save)
+        except Exception as e:  # noqa: BLE001 - e.g. cuDNN refusing a shape at compile time
+            if args.attention != "cudnn":
+                raise
+            print(f"!! {views} view(s) with cuDNN attention failed ({type(e).__name__}: {str(e)[:300]}); "
+                  "retrying with XLA attention", flush=True)
+            r, info = run_views(dataclasses.replace(args, attention="xla"), views, save)
+            info["cudnn_failed"] = f"{type(e).__name__}: {str(e)[:300]}"
         rows += r
         infos.append(info)
     summary = summarize(rows, infos, args)

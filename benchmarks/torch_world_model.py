@@ -18,7 +18,6 @@ inside SDPA. The control tokenizer runs in fp32 (its inputs are fp32), as in JAX
 
 from __future__ import annotations
 
-import math
 from typing import Any
 
 import numpy as np
@@ -274,4 +273,4 @@ def max_abs_diff(a: torch.Tensor, b) -> tuple[float, float]:
     return float(np.max(np.abs(got - ref))), float(np.max(np.abs(ref)))
 
 
-__all__ = ["TorchWorldModel", "max_abs_diff", "to_torch_controls", "weights_from_params", "math"]
+__all__ = ["TorchWorldModel", "max_abs_diff", "to_torch_controls", "weights_from_params"]

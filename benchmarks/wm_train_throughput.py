@@ -100,8 +100,15 @@ def main(args: Args) -> None:
           f"batch {args.batch} x {window} frames x {cfg.num_tokens} visual tokens, {'bf16' if args.bf16 else 'fp32'}, "
           f"attention {args.attention}", flush=True)
     t0 = time.perf_counter()
-    params, opt_state, loss = update(params, opt_state, batch)
-    loss.block_until_ready()
+    try:
+        new_params, new_opt, loss = update(params, opt_state, batch)
+        loss.block_until_ready()
+    except Exception as e:  # noqa: BLE001 - e.g. cuDNN refusing a shape at compile time
+        if args.attention != "cudnn":
+            raise
+        print(f"!! cuDNN attention failed ({type(e).__name__}: {str(e)[:300]}); rerunning with XLA attention", flush=True)
+        return main(dataclasses.replace(args, attention="xla"))
+    params, opt_state = new_params, new_opt
     compile_s = time.perf_counter() - t0
     print(f"first step (compile) {compile_s:.1f} s, loss {float(loss):.4f}", flush=True)
     for _ in range(max(args.warmup - 1, 0)):
