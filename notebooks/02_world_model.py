@@ -88,6 +88,21 @@ def candidate_name(i: int) -> str:
     return f"policy sample {i}" if i < k else f"primitive {PRIMITIVE_NAMES[i - k]}"
 
 
+def mosaic(rows, pad=2, framed=(), frame_color=(40, 220, 60)):
+    """Rows of equally sized uint8 frames -> one image (a ``pad``-pixel border round every frame,
+    coloured for the rows in ``framed``) and the pixel centres of its rows and columns, so one
+    ``imshow`` with tick labels replaces a grid of axes (much faster to draw)."""
+    rows = np.asarray(rows)  # [R, C, h, w, 3]
+    r, c, h, w, _ = rows.shape
+    cell = np.zeros((r, c, h + 2 * pad, w + 2 * pad, 3), np.uint8)
+    cell[:] = 255
+    for i in framed:
+        cell[i] = frame_color
+    cell[:, :, pad:pad + h, pad:pad + w] = rows
+    img = cell.transpose(0, 2, 1, 3, 4).reshape(r * (h + 2 * pad), c * (w + 2 * pad), 3)
+    return img, (np.arange(r) + 0.5) * (h + 2 * pad), (np.arange(c) + 0.5) * (w + 2 * pad)
+
+
 # %% [markdown]
 # ## Imagine and compare, in one compiled function
 # `imagine_latents` prefills the world model's context with the encoded observation once and rolls
@@ -136,21 +151,21 @@ H = steer_cfg.horizon
 cols = [0] + list(range(1, H + 1, max(1, H // 5)))
 if cols[-1] != H:
     cols.append(H)
-fig, axes = plt.subplots(2 * len(SHOW), len(cols), figsize=(1.3 * len(cols), 1.35 * 2 * len(SHOW)), squeeze=False)
+rows, labels = [], []
 for i, c in enumerate(SHOW):
-    for j, t in enumerate(cols):
-        for r, kind in enumerate(("real", "imagined")):
-            ax = axes[2 * i + r, j]
-            ax.imshow(out["current"] if t == 0 else out[kind][i, t - 1])
-            ax.set_xticks([])
-            ax.set_yticks([])
-            if i == 0 and r == 0:
-                ax.set_title("now" if t == 0 else f"t+{t}", fontsize=8)
-            if j == 0:
-                ax.set_ylabel(f"{kind}\n{candidate_name(c).replace('primitive ', '')}", fontsize=6)
-fig.suptitle(f"{VIEWS[steer_cfg.score_view]} view: real (simulator) vs imagined (world model)", fontsize=9)
+    for kind in ("real", "imagined"):
+        rows.append([out["current"] if t == 0 else out[kind][i, t - 1] for t in cols])
+        labels.append(f"{candidate_name(c).replace('primitive ', '')}: {kind}")
+img, yc, xc = mosaic(rows, framed=range(1, len(rows), 2), frame_color=(120, 160, 255))
+fig, ax = plt.subplots(figsize=(1.25 * len(cols) + 1.6, 1.25 * len(rows)))
+ax.imshow(img)
+ax.set_yticks(yc, labels, fontsize=7)
+ax.set_xticks(xc, ["now" if t == 0 else f"t+{t}" for t in cols], fontsize=8)
+ax.tick_params(length=0)
+ax.xaxis.tick_top()
+ax.set_title(f"{VIEWS[steer_cfg.score_view]} view: real (simulator) vs imagined (world model, framed blue)", fontsize=9)
 fig.tight_layout()
-fig.savefig(f"{OUT}/imagined_vs_real.png", dpi=110)
+fig.savefig(f"{OUT}/imagined_vs_real.png", dpi=110, bbox_inches="tight")
 
 # %% [markdown]
 # ## Latent error per rollout step

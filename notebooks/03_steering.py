@@ -66,10 +66,14 @@ def start(rng):
     return state, env.observe(state)
 
 
-state, obs = start(jax.random.key(0))
+# The keys eval.closed_loop derives for episode 0 of seed 0, so that this step is the first steering
+# step of the `full` episode below (same scene, same policy samples).
+rng_reset, rng_steer = jax.random.split(jax.random.split(jax.random.key(0), 1)[0])
+state, obs = start(rng_reset)
 instruction = env.instruction(state)
 tokens = jnp.asarray(tok.encode(instruction)[0])
-out = jax.device_get(steer(params, obs, tokens, jax.random.key(1), jnp.int32(steer_cfg.max_samples), method("full")[1]))
+out = jax.device_get(steer(params, obs, tokens, jax.random.fold_in(rng_steer, 0), jnp.int32(steer_cfg.max_samples),
+                           method("full")[1]))
 print("instruction:", instruction)
 
 K = steer_cfg.max_samples
@@ -77,6 +81,21 @@ K = steer_cfg.max_samples
 
 def source_name(src: int) -> str:
     return f"policy {src}" if src < SOURCE_PRIMITIVE else PRIMITIVE_NAMES[src - SOURCE_PRIMITIVE]
+
+
+def mosaic(rows, pad=2, framed=(), frame_color=(40, 220, 60)):
+    """Rows of equally sized uint8 frames -> one image (a ``pad``-pixel border round every frame,
+    coloured for the rows in ``framed``) and the pixel centres of its rows and columns, so one
+    ``imshow`` with tick labels replaces a grid of axes (much faster to draw)."""
+    rows = np.asarray(rows)  # [R, C, h, w, 3]
+    r, c, h, w, _ = rows.shape
+    cell = np.zeros((r, c, h + 2 * pad, w + 2 * pad, 3), np.uint8)
+    cell[:] = 255
+    for i in framed:
+        cell[i] = frame_color
+    cell[:, :, pad:pad + h, pad:pad + w] = rows
+    img = cell.transpose(0, 2, 1, 3, 4).reshape(r * (h + 2 * pad), c * (w + 2 * pad), 3)
+    return img, (np.arange(r) + 0.5) * (h + 2 * pad), (np.arange(c) + 0.5) * (w + 2 * pad)
 
 
 names = [source_name(int(s)) for s in out.candidates.source]
@@ -95,22 +114,18 @@ for i, (n, a, s) in enumerate(zip(names, out.candidates.actions, out.scores)):
 H = steer_cfg.horizon
 cols = [0, 2, 4, 6, 8, H] if H >= 8 else list(range(H + 1))
 current = np.asarray(obs.images[steer_cfg.score_view])
-fig, axes = plt.subplots(len(names), len(cols), figsize=(1.2 * len(cols) + 1.0, 1.15 * len(names)), squeeze=False)
-for i, n in enumerate(names):
-    for j, t in enumerate(cols):
-        ax = axes[i, j]
-        ax.imshow(current if t == 0 else out.imagined[i, t - 1])
-        ax.set_xticks([])
-        ax.set_yticks([])
-        for side in ax.spines.values():
-            side.set_color("limegreen" if i == chosen else "0.6")
-            side.set_linewidth(3 if i == chosen else 0.5)
-        if i == 0:
-            ax.set_title("now" if t == 0 else f"t+{t}", fontsize=8)
-        if j == 0:
-            ax.set_ylabel(f"{n}\n{out.scores[i]:+.2f}", fontsize=6, rotation=0, ha="right", va="center")
+rows = [[current if t == 0 else out.imagined[i, t - 1] for t in cols] for i in range(len(names))]
+img, yc, xc = mosaic(rows, framed=[chosen])
+fig, ax = plt.subplots(figsize=(1.2 * len(cols) + 1.6, 1.15 * len(names)))
+ax.imshow(img)
+ax.set_yticks(yc, [f"{n}  {s:+.2f}" + ("  (chosen)" if i == chosen else "") for i, (n, s) in
+                   enumerate(zip(names, out.scores))], fontsize=7)
+ax.set_xticks(xc, ["now" if t == 0 else f"t+{t}" for t in cols], fontsize=8)
+ax.tick_params(length=0)
+ax.xaxis.tick_top()
+ax.set_title("imagined futures of every candidate (score; chosen framed green)", fontsize=9)
 fig.tight_layout()
-fig.savefig(f"{OUT}/steering_step.png", dpi=110)
+fig.savefig(f"{OUT}/steering_step.png", dpi=110, bbox_inches="tight")
 
 # %%
 fig, ax = plt.subplots(figsize=(6, 2.6))
@@ -129,16 +144,33 @@ fig.savefig(f"{OUT}/steering_scores.png", dpi=110)
 # ## Full episodes, steered vs unsteered
 # `eval.closed_loop.run_episodes` vmaps the episode (a `lax.scan` over steering steps, each
 # executing the first `execute_steps` actions of the chosen chunk) over environments; here two
-# environments from the same initial scene, one per method. `record=True` keeps the real frames and
-# the imagined candidates, from which `eval.demo.steering_frames` draws the video.
+# environments from the same initial scene (the one above), one per method. `record=True` keeps
+# the real frames and the imagined candidates, from which `eval.demo.steering_frames` draws the
+# video. With the bundled `sim` checkpoints and the default 60 control steps this takes several
+# minutes on 2 CPU cores (most of it compiling the episode once).
 
 # %%
 names_m = ["policy", "full"]
 res = run_episodes(env, system, params, steer_cfg, cfg.execute_steps, tok, [method(n)[1] for n in names_m], 2,
                    seed=0, batch=2, record=True, rng_index=np.array([0, 0]))
+
+
+def runs(sources) -> str:
+    """Chosen candidates per steering step, run-length encoded: 'policy 0 x3, up, gripper_open x2'."""
+    out, names_ = [], [source_name(int(s)) for s in sources]
+    for n in names_:
+        if out and out[-1][0] == n:
+            out[-1][1] += 1
+        else:
+            out.append([n, 1])
+    return ", ".join(n if c == 1 else f"{n} x{c}" for n, c in out)
+
+
 rows = [{"method": n, "success": bool(res.success[i]), "final_progress": round(float(res.final_progress[i]), 3),
-         "chosen": ", ".join(source_name(int(s)) for s in res.chosen_source[i])} for i, n in enumerate(names_m)]
+         "chosen per steering step": runs(res.chosen_source[i])} for i, n in enumerate(names_m)]
 print(markdown_table(rows))
+print("first steering step of the full episode chose", source_name(int(res.chosen_source[1, 0])),
+      "- the step opened up above chose", names[chosen])
 print("full:", summarize(env, jax.tree.map(lambda x: x[1:], res))["chosen_source"])
 video = write_video(f"{OUT}/steering_episode.gif", steering_frames(res, 1, K), fps=2)
 print("video (real view | imagined candidates, chosen framed):", video)
