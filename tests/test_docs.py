@@ -24,7 +24,10 @@ def test_api_pages_generate(tmp_path):
     pipeline = (tmp_path / "steer.pipeline.md").read_text()
     assert "### `make_steer`" in pipeline and "make_steer(system: SteerSystem, cfg: SteerConfig)" in pipeline
     assert "| `max_samples` | `int` | `5` |" in pipeline  # dataclass fields with defaults
-    assert "could not import" not in index, "a module failed to import while generating the API pages"
+    # a module may need an optional extra (torch, ...); any other import failure is a bug
+    broken = [ln for ln in index.splitlines() if "could not import" in ln
+              and not ("ModuleNotFoundError" in ln and "No module named 'dreamsteer_jax" not in ln)]
+    assert not broken, f"modules failed to import while generating the API pages: {broken}"
     assert make_api.main(["--out", str(tmp_path), "--check"]) == 0  # deterministic: a rerun matches
 
 
