@@ -5,7 +5,8 @@ Same architecture, same parameters (``weights_from_params`` converts our NNX sta
 algorithm as ``WorldModel.rollout_candidates``: the control stream of every candidate over all frames
 in one pass (per layer: cross-attention keys/values), then H visual-only steps batched over the
 candidates, each layer's temporal keys/values in a preallocated token-major ring
-[C, N, S, heads, Dh] written in place (``index_copy_``). Spatial, temporal and cross attention use
+[C, N, S, heads, Dh] written in place (``index_copy_``); Q/K/V of each self-attention as one
+matmul (as in JAX). Spatial, temporal and cross attention use
 ``F.scaled_dot_product_attention``; ``compile=True`` wraps the control stream and the step in
 ``torch.compile``.
 
@@ -112,6 +113,8 @@ class TorchWorldModel(torch.nn.Module):
             out = {x: lin(f"{prefix}.{x}", layer) for x in ("q", "k", "v", "o")}
             out["q_norm"] = t(weights[f"{prefix}.q_norm.scale"][layer])
             out["k_norm"] = t(weights[f"{prefix}.k_norm.scale"][layer])
+            # one [3D, D] Q/K/V projection for self-attention, as the JAX fast path does
+            out["qkv"] = {"w": torch.cat([out["q"]["w"], out["k"]["w"], out["v"]["w"]], dim=0).contiguous()}
             return out
 
         self.layers: list[dict[str, Any]] = []
@@ -151,9 +154,8 @@ class TorchWorldModel(torch.nn.Module):
         return x.reshape(*x.shape[:-1], self.h, self.dh)
 
     def _qkv(self, x, p):
-        q = _rms_norm(self._split(self._linear(x, p["q"])), p["q_norm"])
-        k = _rms_norm(self._split(self._linear(x, p["k"])), p["k_norm"])
-        return q, k, self._split(self._linear(x, p["v"]))
+        q, k, v = (self._split(a) for a in self._linear(x, p["qkv"]).chunk(3, dim=-1))
+        return _rms_norm(q, p["q_norm"]), _rms_norm(k, p["k_norm"]), v
 
     def _out(self, o, p):
         return self._linear(o.reshape(*o.shape[:-2], self.d), p["o"])

@@ -7,12 +7,12 @@ One teacher-forcing update (the trainer's recipe: float32 master weights cast to
 forward/backward pass, AdamW + clipping from ``trainer.make_optimizer``, donated state) on
 ``batch`` windows of ``window`` frames (paper: T_c = 16) of random latents with all views present.
 The frozen visual encoder is not part of this measurement (the world model trains on its latents).
-``warmup`` untimed steps, then ``steps`` steps dispatched back to back and timed to the last
-result. Visual tokens/s per GPU = batch * window * V * P / step time; MFU = analytic FLOPs
+``warmup`` untimed steps, then ``steps`` timed steps (each ended by ``block_until_ready``;
+throughput from the median). Visual tokens/s per GPU = batch * window * V * P / step time; MFU = analytic FLOPs
 (``world_model.train_flops``: 3 x forward) / step time / ``peak_tflops``.
 Writes results/wm_train_throughput.json (+ .md).
 
-Memory: activations ~ 8 GB per 16-frame 3-view window at D=1536 without rematerialisation (with
+Memory (an estimate, not measured): activations ~ 8 GB per 16-frame 3-view window at D=1536, no remat (with
 cuDNN attention, which keeps no attention matrix); batch 4 leaves room on a 78 GB card.
 """
 
@@ -114,11 +114,13 @@ def main(args: Args) -> None:
     for _ in range(max(args.warmup - 1, 0)):
         params, opt_state, loss = update(params, opt_state, batch)
     loss.block_until_ready()
-    t0 = time.perf_counter()
+    times = []
     for _ in range(args.steps):
+        t0 = time.perf_counter()
         params, opt_state, loss = update(params, opt_state, batch)
-    loss.block_until_ready()
-    step_s = (time.perf_counter() - t0) / args.steps
+        loss.block_until_ready()
+        times.append(time.perf_counter() - t0)
+    step_s = float(np.median(times))
     tokens = args.batch * window * cfg.num_tokens
     flops = wm.train_flops(cfg, args.batch, window)
     tflops = flops / step_s / 1e12
@@ -129,7 +131,8 @@ def main(args: Args) -> None:
     except Exception:  # noqa: BLE001 - not every backend reports memory
         pass
     row = {"variant": "teacher_forcing", "batch": args.batch, "window": window, "views": cfg.num_views,
-           "median_ms": 1000.0 * step_s, "p90_ms": None, "calls": args.steps,
+           "median_ms": 1000.0 * step_s, "p90_ms": 1000.0 * float(np.percentile(times, 90)), "calls": args.steps,
+           "mean_ms": 1000.0 * float(np.mean(times)),
            "visual_tokens_per_s": tokens / step_s, "tflops": tflops, "mfu_pct": 100.0 * tflops / args.peak_tflops,
            "gflop_per_step": flops / 1e9, "compile_s": compile_s, "final_loss": float(loss), **mem}
     print(f"step {1000 * step_s:.1f} ms, {tokens / step_s:,.0f} visual tokens/s, {tflops:.1f} TFLOP/s, "
@@ -137,7 +140,7 @@ def main(args: Args) -> None:
           flush=True)
     summary = {"visual_tokens_per_s_per_gpu": tokens / step_s, "mfu_pct": row["mfu_pct"], "peak_tflops": args.peak_tflops,
                "flops": "analytic: world_model.train_flops (3 x forward, useful attention keys only)",
-               "note": "time per step = wall time of `steps` back-to-back updates / steps (no per-step sync); p90 n/a"}
+               "note": "per-step wall times, each ended by block_until_ready; throughput from the median step"}
     write_results("wm_train_throughput", [row], summary,
                   run_meta("wm_train_throughput", args.preset, args.seed, time.time() - t_start,
                            config=dataclasses.asdict(args)),

@@ -229,3 +229,16 @@ def test_multi_head_attention_masks_and_reuses_kv():
     ref = mha.o(jnp.einsum("hts,shd->thd", w, v).reshape(6, D))
     np.testing.assert_allclose(y, ref, rtol=1e-4, atol=1e-5)
     chex.assert_shape(mha(x, jnp.ones(6, bool)), (6, D))
+
+
+@pytest.mark.parametrize("kind", ["world_model", "policy"])
+def test_fused_qkv_equals_three_projections(kind):
+    """One [D, 3D] Q/K/V matmul (the decode fast path) == the three projections."""
+    from dreamsteer_jax.models.attention import Heads
+
+    heads = Heads(D, HEADS, rngs=nnx.Rngs(3)) if kind == "world_model" else MultiHeadAttention(D, HEADS, rngs=nnx.Rngs(3))
+    x = jax.random.normal(jax.random.key(10), (5, D))
+    for a, b in zip(heads.qkv(x, heads.fused_qkv()), heads.qkv(x)):
+        np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-5)
+    with pytest.raises(ValueError, match="cross-attention"):
+        Heads(D, HEADS, kv_dim=8, rngs=nnx.Rngs(0)).fused_qkv()

@@ -172,6 +172,31 @@ class Heads(nnx.Module):
     def out(self, o: Float[Array, "... H Dh"]) -> Float[Array, "... D"]:
         return self.o(o.reshape(*o.shape[:-2], -1))
 
+    def fused_qkv(self) -> tuple[Float[Array, "D 3D"], Float[Array, "3D"] | None]:
+        """The Q/K/V kernels side by side (and biases), for ``qkv``: one [D, 3D] matmul instead of
+        three [D, D] ones (a wider matmul fills the GPU better). Self-attention only."""
+        if self.q.in_features != self.k.in_features:
+            raise ValueError("fused_qkv: queries and keys read different widths (cross-attention)")
+        w = jnp.concatenate([self.q.kernel[...], self.k.kernel[...], self.v.kernel[...]], axis=1)
+        b = None
+        if self.q.bias is not None:
+            b = jnp.concatenate([self.q.bias[...], self.k.bias[...], self.v.bias[...]])
+        return w, b
+
+    def qkv(self, x: Float[Array, "... D"], fused: tuple | None = None):
+        """(queries, keys, values), each [..., H, Dh]; with ``fused`` (``fused_qkv()``, computed
+        once outside a loop) as one matmul, else three."""
+        if fused is None:
+            return (self.queries(x), *self.keys_values(x))
+        w, b = fused
+        y = x @ w.astype(x.dtype)
+        if b is not None:
+            y = y + b.astype(y.dtype)
+        q, k, v = (self._split(a) for a in jnp.split(y, 3, axis=-1))
+        if self.qk_norm:
+            q, k = self.q_norm(q), self.k_norm(k)
+        return q, k, v
+
 
 class MultiHeadAttention(Heads):
     """Plain multi-head attention over token sequences (no RoPE), with a key mask; the keys and
@@ -206,12 +231,12 @@ class SpatialAttention(nnx.Module):
         self.rope_base, self.impl = rope_base, impl
 
     def __call__(
-        self, x: Float[Array, "T N D"], pos: Float[Array, "N 2"], key_mask: Bool[Array, "N"]
+        self, x: Float[Array, "T N D"], pos: Float[Array, "N 2"], key_mask: Bool[Array, "N"], fused: tuple | None = None
     ) -> Float[Array, "T N D"]:
+        """``fused``: optional ``heads.fused_qkv()`` (one Q/K/V matmul)."""
         rot = jax.vmap(lambda a: rope(a, pos, self.rope_base))
-        q = rot(self.heads.queries(x))
-        k, v = self.heads.keys_values(x)
-        return self.heads.out(attend_keys(q, rot(k), v, key_mask, self.impl))
+        q, k, v = self.heads.qkv(x, fused)
+        return self.heads.out(attend_keys(rot(q), rot(k), v, key_mask, self.impl))
 
 
 class TemporalAttention(nnx.Module):
@@ -232,11 +257,12 @@ class TemporalAttention(nnx.Module):
         self.heads = Heads(dim, num_heads, rngs=rngs)
         self.window, self.rope_base, self.joint, self.impl = window, rope_base, joint, impl
 
-    def project(self, x: Float[Array, "T N D"], t_pos: Int[Array, "T"]):
-        """Rotated queries, keys and values of a chunk, each [T, N, H, Dh]."""
+    def project(self, x: Float[Array, "T N D"], t_pos: Int[Array, "T"], fused: tuple | None = None):
+        """Rotated queries, keys and values of a chunk, each [T, N, H, Dh]; ``fused``: optional
+        ``heads.fused_qkv()``."""
         rot = jax.vmap(lambda a: rope(a, t_pos[:, None], self.rope_base), in_axes=1, out_axes=1)
-        k, v = self.heads.keys_values(x)
-        return rot(self.heads.queries(x)), rot(k), v
+        q, k, v = self.heads.qkv(x, fused)
+        return rot(q), rot(k), v
 
     def attend(
         self,

@@ -186,13 +186,18 @@ class Block(nnx.Module):
         x = x + self.mlp(self.n_mlp(x))
         return x, (k, v)
 
-    def visual_decode(self, x, t, pos2d, key_mask, cross_kv, ring_k, ring_v, ring_pos, slot):
+    def fused_qkv(self):
+        """(spatial, temporal) one-matmul Q/K/V kernels for ``visual_decode``."""
+        return self.spatial.heads.fused_qkv(), self.temporal.heads.fused_qkv()
+
+    def visual_decode(self, x, t, pos2d, key_mask, cross_kv, ring_k, ring_v, ring_pos, slot, fused=None):
         """``visual`` for ONE frame x [N, D] at time ``t`` against a token-major ring
         (ring_k/ring_v [N, S, H, Dh], ring_pos [S] already listing ``t`` at ``slot``): this
         frame's keys/values are written into the ring in place, then attended with it.
-        Returns (new x, ring_k, ring_v)."""
-        x = x + self.spatial(self.n_spatial(x)[None], pos2d, key_mask)[0]
-        q, k, v = self.temporal.project(self.n_temporal(x)[None], t[None])  # [1, N, H, Dh]
+        ``fused``: optional ``fused_qkv()``. Returns (new x, ring_k, ring_v)."""
+        fs, ft = (None, None) if fused is None else fused
+        x = x + self.spatial(self.n_spatial(x)[None], pos2d, key_mask, fs)[0]
+        q, k, v = self.temporal.project(self.n_temporal(x)[None], t[None], ft)  # [1, N, H, Dh]
         write = lambda ring, new: jax.lax.dynamic_update_slice_in_dim(  # noqa: E731
             ring, jnp.swapaxes(new, 0, 1).astype(ring.dtype), slot, axis=1)
         ring_k, ring_v = write(ring_k, k), write(ring_v, v)
@@ -341,8 +346,9 @@ class WorldModel(nnx.Module):
            candidate), into per-layer token-major rings of S = min(T_c, Tctx - 1 + H) slots.
         3. ``lax.scan`` over the H steps; each step runs only the visual stream of one frame per
            candidate (``jax.vmap`` over candidates, so every projection is one matmul over
-           C * V * P tokens), its layers unrolled so that each layer's ring is its own buffer,
-           updated in place at a slot index shared by all candidates.
+           C * V * P tokens; Q/K/V as one [D, 3D] matmul), its layers unrolled so that each
+           layer's ring is its own buffer, updated in place at a slot index shared by all
+           candidates.
         The layers' parameters are sliced out of the stacked tree once per call (not per step),
         so no step copies weights; stage 1 and 2 run once, so unrolling them costs only compile.
         """
@@ -354,6 +360,8 @@ class WorldModel(nnx.Module):
         slots = min(cfg.context, total)
         graphdef, stacked = nnx.split(self.blocks)
         layer_states = [jax.tree.map(lambda a, i=i: a[i], stacked) for i in range(cfg.layers)]
+        # one [D, 3D] Q/K/V matmul per self-attention in the steps, its kernel built once per call
+        fused = [nnx.merge(graphdef, st).fused_qkv() for st in layer_states]
         pos2d = grid_positions(cfg.num_views, cfg.grid)
         key_mask = jnp.repeat(view_mask, cfg.num_patches)
 
@@ -395,7 +403,7 @@ class WorldModel(nnx.Module):
             new = []
             for i, st in enumerate(layer_states):
                 x, rk, rv = nnx.merge(graphdef, st).visual_decode(
-                    x, t, pos2d, key_mask, (ck[i], cv[i]), *rings[i], ring_pos, slot)
+                    x, t, pos2d, key_mask, (ck[i], cv[i]), *rings[i], ring_pos, slot, fused[i])
                 new.append((rk, rv))
             return self._readout(x[None], z[None], view_mask)[0], new
 
