@@ -79,11 +79,12 @@ def make_model(args: Args, views: int):
     import jax.numpy as jnp
     from flax import nnx
 
-    from dreamsteer_jax.configs import get_config
     from dreamsteer_jax.models import ModelParams
     from dreamsteer_jax.models import world_model as wm
 
-    base = get_config(args.preset).world_model
+    if args.preset not in wm.PRESETS:
+        raise KeyError(f"--preset {args.preset!r} unknown; valid: {sorted(wm.PRESETS)}")
+    base = wm.PRESETS[args.preset]  # = configs.get_config(preset).world_model, without importing the simulator
     cfg = dataclasses.replace(base, num_views=views, attention_impl=args.attention or None)
     model = wm.WorldModel(cfg, rngs=nnx.Rngs(args.seed))
     k = model.out_proj.kernel
