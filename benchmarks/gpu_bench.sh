@@ -7,7 +7,7 @@
 # Writes into the results dir given as $1 (default /tmp/results): steer_latency.json/.md (paper
 # preset, 1 and 2 views), latency.json/.md (sim preset stages + closed loop), wm_train_throughput.json/.md,
 # and bench_log.txt (everything printed). Each stage runs under `timeout`; a stage cut short keeps the
-# results it wrote so far (steer_latency after each view count, latency after each measurement).
+# results it wrote so far (both steer_latency and latency rewrite their file after every measurement).
 # Knobs (environment): T_STEER T_LATENCY T_TRAIN (s), STEER_VIEWS, STEER_CALLS, STEER_VARIANTS,
 # LAT_ENVS, LAT_EPISODE_LENGTH, TRAIN_BATCH, EXTRA_STEER / EXTRA_LATENCY / EXTRA_TRAIN (more flags),
 # STEER_PRESET / LAT_PRESET / TRAIN_PRESET (smoke test on CPU: all "tiny").
