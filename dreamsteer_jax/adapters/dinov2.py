@@ -55,7 +55,7 @@ from jaxtyping import Array, Float, UInt8
 
 from dreamsteer_jax.adapters.safetensors_io import load_safetensors
 from dreamsteer_jax.models import ModelParams
-from dreamsteer_jax.models.vision import ResBlock, VisionConfig, check_images, check_latents
+from dreamsteer_jax.models.vision import VisionConfig, add_decoder_layers, check_images, decode_with
 
 IMAGENET_MEAN = (0.485, 0.456, 0.406)
 IMAGENET_STD = (0.229, 0.224, 0.225)
@@ -703,25 +703,10 @@ class ConvDecoder(nnx.Module):
 
     def __init__(self, cfg: VisionConfig, *, rngs: nnx.Rngs):
         self.cfg = cfg
-        p, c, s = cfg.patch, cfg.width, cfg.stem_width
-        self.from_latent = nnx.Linear(cfg.latent_dim, c, rngs=rngs)
-        self.dec_blocks = nnx.List([ResBlock(c, rngs=rngs) for _ in range(cfg.blocks)])
-        self.dec_norm = nnx.LayerNorm(c, rngs=rngs)
-        self.unpatchify = nnx.Linear(c, p * p * s, rngs=rngs)
-        self.refine = nnx.Conv(s, s, (3, 3), rngs=rngs)
-        self.to_rgb = nnx.Conv(s, 3, (3, 3), rngs=rngs)
+        add_decoder_layers(self, cfg, rngs)
 
     def __call__(self, z: Float[Array, "V P Dx"]) -> Float[Array, "V h w 3"]:
-        cfg = self.cfg
-        check_latents(z, cfg)
-        v, g, p, s = cfg.num_views, cfg.grid, cfg.patch, cfg.stem_width
-        x = self.from_latent(z.reshape(v, g, g, cfg.latent_dim))
-        for blk in self.dec_blocks:
-            x = blk(x)
-        x = self.unpatchify(self.dec_norm(x)).reshape(v, g, g, p, p, s)
-        x = x.transpose(0, 1, 3, 2, 4, 5).reshape(v, g * p, g * p, s)  # depth-to-space
-        x = self.to_rgb(jax.nn.gelu(self.refine(jax.nn.gelu(x))))
-        return jax.nn.sigmoid(x.astype(jnp.float32))
+        return decode_with(self, z)
 
 
 def init_jitted(make, rng: jax.Array) -> nnx.Module:

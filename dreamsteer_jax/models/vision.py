@@ -88,6 +88,33 @@ class ResBlock(nnx.Module):
         return x + self.c2(jax.nn.gelu(self.c1(self.norm(x))))
 
 
+def add_decoder_layers(module: nnx.Module, cfg: VisionConfig, rngs: nnx.Rngs) -> None:
+    """Gives ``module`` the decoder's layers (linear Dx -> width, residual 3x3 conv blocks on the
+    patch grid, per-patch depth-to-space, two 3x3 convs) under the names ``decode_with`` reads;
+    shared by ``ConvTokenizerNet`` and decoders trained for other encoders."""
+    p, c, s = cfg.patch, cfg.width, cfg.stem_width
+    module.from_latent = nnx.Linear(cfg.latent_dim, c, rngs=rngs)
+    module.dec_blocks = nnx.List([ResBlock(c, rngs=rngs) for _ in range(cfg.blocks)])
+    module.dec_norm = nnx.LayerNorm(c, rngs=rngs)
+    module.unpatchify = nnx.Linear(c, p * p * s, rngs=rngs)
+    module.refine = nnx.Conv(s, s, (3, 3), rngs=rngs)
+    module.to_rgb = nnx.Conv(s, 3, (3, 3), rngs=rngs)
+
+
+def decode_with(module: nnx.Module, z: Float[Array, "V P Dx"]) -> Float[Array, "V h w 3"]:
+    """Latents -> RGB in [0, 1] through the layers ``add_decoder_layers`` gave ``module``."""
+    cfg = module.cfg
+    check_latents(z, cfg)
+    v, g, p, s = cfg.num_views, cfg.grid, cfg.patch, cfg.stem_width
+    x = module.from_latent(z.reshape(v, g, g, cfg.latent_dim))
+    for blk in module.dec_blocks:
+        x = blk(x)
+    x = module.unpatchify(module.dec_norm(x)).reshape(v, g, g, p, p, s)
+    x = x.transpose(0, 1, 3, 2, 4, 5).reshape(v, g * p, g * p, s)  # depth-to-space
+    x = module.to_rgb(jax.nn.gelu(module.refine(jax.nn.gelu(x))))
+    return jax.nn.sigmoid(x.astype(jnp.float32))
+
+
 class ConvTokenizerNet(nnx.Module):
     """The NNX module behind ``ConvTokenizer`` (encode / decode / reconstruct)."""
 
@@ -100,12 +127,7 @@ class ConvTokenizerNet(nnx.Module):
         self.enc_norm = nnx.LayerNorm(c, rngs=rngs)
         self.to_latent = nnx.Linear(c, cfg.latent_dim, rngs=rngs)
         self.latent_norm = nnx.LayerNorm(cfg.latent_dim, use_bias=False, use_scale=False, rngs=rngs)
-        self.from_latent = nnx.Linear(cfg.latent_dim, c, rngs=rngs)
-        self.dec_blocks = nnx.List([ResBlock(c, rngs=rngs) for _ in range(cfg.blocks)])
-        self.dec_norm = nnx.LayerNorm(c, rngs=rngs)
-        self.unpatchify = nnx.Linear(c, p * p * s, rngs=rngs)
-        self.refine = nnx.Conv(s, s, (3, 3), rngs=rngs)
-        self.to_rgb = nnx.Conv(s, 3, (3, 3), rngs=rngs)
+        add_decoder_layers(self, cfg, rngs)
 
     def encode(self, images: UInt8[Array, "V h w 3"]) -> Float[Array, "V P Dx"]:
         cfg = self.cfg
@@ -120,16 +142,7 @@ class ConvTokenizerNet(nnx.Module):
         return z
 
     def decode(self, z: Float[Array, "V P Dx"]) -> Float[Array, "V h w 3"]:
-        cfg = self.cfg
-        check_latents(z, cfg)
-        v, g, p, s = cfg.num_views, cfg.grid, cfg.patch, cfg.stem_width
-        x = self.from_latent(z.reshape(v, g, g, cfg.latent_dim))
-        for blk in self.dec_blocks:
-            x = blk(x)
-        x = self.unpatchify(self.dec_norm(x)).reshape(v, g, g, p, p, s)
-        x = x.transpose(0, 1, 3, 2, 4, 5).reshape(v, g * p, g * p, s)  # depth-to-space
-        x = self.to_rgb(jax.nn.gelu(self.refine(jax.nn.gelu(x))))
-        return jax.nn.sigmoid(x.astype(jnp.float32))
+        return decode_with(self, z)
 
     def __call__(self, images: UInt8[Array, "V h w 3"]) -> Float[Array, "V h w 3"]:
         return self.decode(self.encode(images))
