@@ -13,3 +13,16 @@ import jax  # noqa: E402
 jax.config.update("jax_compilation_cache_dir", os.environ["JAX_COMPILATION_CACHE_DIR"])
 jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)
 jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
+
+
+def pytest_collection_modifyitems(config, items):
+    """Tests marked ``slow`` (minutes of CPU compilation each) run only with DREAMSTEER_SLOW_TESTS=1
+    or when selected with ``-m slow``; the default suite stays inside CI's 15-minute budget."""
+    import pytest
+
+    if os.environ.get("DREAMSTEER_SLOW_TESTS") == "1" or "slow" in (config.getoption("-m") or ""):
+        return
+    skip = pytest.mark.skip(reason="slow: set DREAMSTEER_SLOW_TESTS=1 (or -m slow) to run it")
+    for item in items:
+        if "slow" in item.keywords:
+            item.add_marker(skip)

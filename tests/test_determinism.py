@@ -66,7 +66,6 @@ def bundle(tmp_path_factory):
     return str(path)
 
 
-@pytest.mark.slow
 def test_eval_with_a_seed_is_identical_across_runs(bundle, tmp_path):
     a = run_eval(bundle, "full", 7, str(tmp_path / "a.npz"))
     b = run_eval(bundle, "full", 7, str(tmp_path / "b.npz"))

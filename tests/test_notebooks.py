@@ -17,7 +17,13 @@ EXPECTED = {
 }
 
 
-@pytest.mark.parametrize("path", NOTEBOOKS, ids=[p.name for p in NOTEBOOKS])
+# 02 and 03 each compile the world model's imagination (and 03 a closed-loop episode) for minutes on a
+# cold CPU cache: opt-in (DREAMSTEER_SLOW_TESTS=1); 01 always runs.
+SLOW = {"02_world_model.py", "03_steering.py"}
+
+
+@pytest.mark.parametrize("path", [pytest.param(p, marks=pytest.mark.slow) if p.name in SLOW else p for p in NOTEBOOKS],
+                         ids=[p.name for p in NOTEBOOKS])
 def test_notebook_runs(path, tmp_path, monkeypatch):
     monkeypatch.setenv("DREAMSTEER_PRESET", "tiny")
     monkeypatch.delenv("DREAMSTEER_CHECKPOINTS", raising=False)  # tiny: random weights, never a bundle
