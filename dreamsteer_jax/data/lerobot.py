@@ -54,6 +54,7 @@ from typing import Any, Literal
 import numpy as np
 
 from dreamsteer_jax.data.shards import ShardWriter
+from dreamsteer_jax.manifests import read_json
 from dreamsteer_jax.types import VIEWS
 
 Source = tuple[str, int, int] | tuple[str] | str
@@ -463,13 +464,7 @@ class LeRobotDataset:
     @classmethod
     def open(cls, root: str | os.PathLike) -> LeRobotDataset:
         root = Path(root)
-        info_path = root / "meta" / "info.json"
-        if not info_path.exists():
-            raise FileNotFoundError(f"LeRobot dataset '{root}': no meta/info.json (is this a LeRobot dataset folder?)")
-        try:
-            info = json.loads(info_path.read_text())
-        except json.JSONDecodeError as e:
-            raise ValueError(f"LeRobot dataset '{root}': meta/info.json is not valid JSON ({e})") from e
+        info = read_json(root, "meta/info.json", "LeRobot dataset", " (is this a LeRobot dataset folder?)")
         version = str(info.get("codebase_version", ""))
         if version.startswith("v3"):
             raise ValueError(

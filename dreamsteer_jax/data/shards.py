@@ -23,7 +23,7 @@ from typing import Any, Mapping, Sequence
 
 import numpy as np
 
-from dreamsteer_jax.manifests import read_versioned_json, write_json_atomic
+from dreamsteer_jax.manifests import read_json, read_versioned_json, write_json_atomic
 
 FORMAT_VERSION = 1
 
@@ -134,13 +134,7 @@ def load_shard(path: str | os.PathLike, name: str, mmap: bool = True) -> tuple[d
             arrays[k] = np.load(f, mmap_mode="r" if mmap else None)
         except (ValueError, OSError, EOFError) as e:
             raise ValueError(f"dataset shard '{d}': field file {f.name} is corrupt or truncated ({e})") from e
-    m = d / "meta.json"
-    if not m.exists():
-        raise FileNotFoundError(f"dataset shard '{d}': missing meta.json")
-    try:
-        meta = json.loads(m.read_text())
-    except json.JSONDecodeError as e:
-        raise ValueError(f"dataset shard '{d}': meta.json is not valid JSON ({e})") from e
+    meta = read_json(d, "meta.json", "dataset shard")
     n = arrays["valid"].shape[0]
     if not isinstance(meta, list) or len(meta) != n:
         got = len(meta) if isinstance(meta, list) else type(meta).__name__
