@@ -10,4 +10,4 @@ import tyro
 from steering_tables import Args, main
 
 if __name__ == "__main__":
-    main(dataclasses.replace(tyro.cli(Args, default=Args(tables=("ood_objects",))), tables=("ood_objects",)))
+    main(dataclasses.replace(tyro.cli(Args), tables=("ood_objects",)))

@@ -10,4 +10,4 @@ import tyro
 from steering_tables import Args, main
 
 if __name__ == "__main__":
-    main(dataclasses.replace(tyro.cli(Args, default=Args(tables=("proposal_count",))), tables=("proposal_count",)))
+    main(dataclasses.replace(tyro.cli(Args), tables=("proposal_count",)))
