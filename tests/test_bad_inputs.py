@@ -325,6 +325,8 @@ def test_steer_names_and_config():
         SteerConfig(scorer="magic")
     with pytest.raises(ValueError, match=r"SteerConfig.max_samples: expected >= 1, got 0"):
         SteerConfig(max_samples=0)
+    with pytest.raises(ValueError, match=r"SteerConfig.score_chunk: expected >= 0 \(0 = all candidates at once\), got -1"):
+        SteerConfig(score_chunk=-1)
 
 
 def test_run_episodes_rejects_counts(tiny, env):

@@ -1,5 +1,7 @@
 """The one-jit steering step on the tiny preset with random weights."""
 
+import dataclasses
+
 import chex
 import jax
 import jax.numpy as jnp
@@ -91,6 +93,21 @@ def test_vmap_over_envs_matches_single(system_and_params, full_step):
         single = steer(params, jax.tree.map(lambda x: x[i], obs), tokens[i], rngs[i], jnp.int32(5), meth)
         np.testing.assert_allclose(out.scores[i], single.scores, rtol=1e-4, atol=1e-4)
         assert int(out.chosen[i]) == int(single.chosen)
+
+
+def test_score_chunk_does_not_change_scores(system_and_params, full_step):
+    """Scoring one candidate at a time (the default, lax.map) or four at a time (lax.map over vmapped
+    chunks, with a remainder) equals scoring all at once (vmap)."""
+    _, params = system_and_params
+    cfg, steer = full_step
+    assert cfg.score_chunk == 1
+    args = (params, _obs(), _tokens(), jax.random.key(4), jnp.int32(5), method("full")[1])
+    ref = steer(*args)
+    for chunk in (0, 4):
+        other = jax.jit(make_steer(system_and_params[0], dataclasses.replace(cfg, score_chunk=chunk)))(*args)
+        np.testing.assert_allclose(other.scores, ref.scores, rtol=1e-5, atol=1e-5)
+        np.testing.assert_array_equal(other.imagined, ref.imagined)
+        assert int(other.chosen) == int(ref.chosen)
 
 
 @pytest.mark.parametrize("name", ["policy", "random", "primitives+steer"])

@@ -70,10 +70,15 @@ def check_images(images, cfg: VisionConfig, name: str = "images") -> None:
         raise TypeError(f"{name}: expected dtype uint8, got {images.dtype}")
 
 
-def check_latents(z, cfg: VisionConfig, name: str = "z") -> None:
+def check_latents(z, cfg: VisionConfig, name: str = "z", any_frames: bool = False) -> None:
+    """Static check: latents [V, P, Dx] matching ``cfg``; with ``any_frames`` any leading count
+    N >= 1 is accepted (the decoder works frame by frame)."""
+    shape = getattr(z, "shape", None)
     want = (cfg.num_views, cfg.num_patches, cfg.latent_dim)
-    if getattr(z, "shape", None) != want:
-        raise ValueError(f"{name}: expected shape {want} (V, P, Dx), got {getattr(z, 'shape', None)}")
+    if any_frames and shape is not None and len(shape) == 3 and shape[0] >= 1 and shape[1:] == want[1:]:
+        return
+    if shape != want:
+        raise ValueError(f"{name}: expected shape {want} (V, P, Dx), got {shape}")
 
 
 class ResBlock(nnx.Module):
@@ -102,10 +107,12 @@ def add_decoder_layers(module: nnx.Module, cfg: VisionConfig, rngs: nnx.Rngs) ->
 
 
 def decode_with(module: nnx.Module, z: Float[Array, "V P Dx"]) -> Float[Array, "V h w 3"]:
-    """Latents -> RGB in [0, 1] through the layers ``add_decoder_layers`` gave ``module``."""
+    """Latents [N, P, Dx] -> RGB [N, h, w, 3] in [0, 1] through the layers ``add_decoder_layers``
+    gave ``module``. Frames decode independently, so N may be any count (usually the V views; the
+    steering pipeline decodes only the scored view)."""
     cfg = module.cfg
-    check_latents(z, cfg)
-    v, g, p, s = cfg.num_views, cfg.grid, cfg.patch, cfg.stem_width
+    check_latents(z, cfg, any_frames=True)
+    v, g, p, s = z.shape[0], cfg.grid, cfg.patch, cfg.stem_width
     x = module.from_latent(z.reshape(v, g, g, cfg.latent_dim))
     for blk in module.dec_blocks:
         x = blk(x)
@@ -155,7 +162,9 @@ class VisualTokenizer(Protocol):
 
     def encode(self, params, images: UInt8[Array, "V h w 3"]) -> Float[Array, "V P Dx"]: ...
 
-    def decode(self, params, z: Float[Array, "V P Dx"]) -> Float[Array, "V h w 3"]: ...
+    def decode(self, params, z: Float[Array, "N P Dx"]) -> Float[Array, "N h w 3"]:
+        """Frame by frame: any number N of frames (views) decodes, each independently."""
+        ...
 
 
 @dataclasses.dataclass(frozen=True)

@@ -55,6 +55,12 @@ class SteerConfig:
     # (real frame, decoded frame) and the decoder's blur enters every candidate's score; passing
     # o_t through the same encode -> decode puts all H+1 scored frames in one domain.
     reconstruct_current: bool = True
+    # Candidates decoded and scored together. Decoder and value activations grow with
+    # environments x chunk x (H+1) frames: a closed-loop batch of 512 sim-preset environments with
+    # all 13 candidates at once needs 97 GiB for one decoder convolution (measured on an H100), so
+    # the default takes one candidate at a time (lax.map); 0 scores all at once (vmap), the lowest
+    # latency for a single environment.
+    score_chunk: int = 1
 
     def __post_init__(self):
         if self.max_samples < 1:
@@ -63,6 +69,8 @@ class SteerConfig:
             raise ValueError(f"SteerConfig.horizon: expected >= 1, got {self.horizon}")
         if self.scorer not in SCORERS:
             raise ValueError(f"SteerConfig.scorer: expected one of {SCORERS}, got {self.scorer!r}")
+        if self.score_chunk < 0:
+            raise ValueError(f"SteerConfig.score_chunk: expected >= 0 (0 = all candidates at once), got {self.score_chunk}")
 
     @property
     def num_candidates(self) -> int:
@@ -159,9 +167,10 @@ def imagine_latents(system: SteerSystem, params: SteerParams, obs: Observation, 
 
 def decode_view(system: SteerSystem, params: SteerParams, z: Float[Array, "C H V P Dx"], view: int
                 ) -> UInt8[Array, "C H h w 3"]:
-    """Decoded frames of one view. The decoder contract is per frame [V, P, Dx]; one view is kept."""
-    decoded = jax.vmap(jax.vmap(lambda zt: system.vision.decode(params.vision, zt)[view]))(z)
-    return to_uint8(decoded)
+    """Decoded frames of one view. The decoder works frame by frame (``[V, P, Dx] -> [V, h, w, 3]``
+    for any V), so only the kept view's latents are decoded: decoding all V and slicing afterwards
+    costs V times the memory (XLA does not push the slice through the convolutions)."""
+    return to_uint8(jax.vmap(jax.vmap(lambda zt: system.vision.decode(params.vision, zt[view:view + 1])[0]))(z))
 
 
 def true_rollouts(env, env_state, actions: Float[Array, "C H 7"]):
@@ -190,17 +199,30 @@ def score_candidates(system: SteerSystem, cfg: SteerConfig, params: SteerParams,
     current = obs.images[cfg.score_view]
     if cfg.scorer == "world_model":
         z0 = system.vision.encode(params.vision, obs.images)  # [V, P, Dx]
-        frames = decode_view(system, params, imagine_latents(system, params, obs, z0, cands.actions), cfg.score_view)
+        z_hat = imagine_latents(system, params, obs, z0, cands.actions)  # [C, H, V, P, Dx]
         if cfg.reconstruct_current:
-            current = to_uint8(system.vision.decode(params.vision, z0)[cfg.score_view])
+            current = to_uint8(system.vision.decode(params.vision, z0[cfg.score_view:cfg.score_view + 1])[0])
+        frames_of = lambda z_c: decode_view(system, params, z_c[None], cfg.score_view)[0]  # noqa: E731
+        per_candidate = z_hat
     else:
         if env_state is None or system.env is None:
             raise ValueError("scorer 'oracle' rolls candidates out in the true simulator: it needs system.env "
                              "and env_state")
         frames, progress = true_rollouts(system.env, env_state, cands.actions)
-        frames = frames[:, :, cfg.score_view]
-    clips = jnp.concatenate([jnp.broadcast_to(current, (c, 1, *frames.shape[2:])), frames], axis=1)  # [C, H+1, h, w, 3]
-    scores = jax.vmap(system.value.trajectory_score, in_axes=(None, 0, None))(params.value, clips, tokens)
+        frames_of = lambda f: f  # noqa: E731
+        per_candidate = frames[:, :, cfg.score_view]
+
+    def decode_and_score(x):
+        """One candidate's scored frames [H, h, w, 3] and its trajectory score."""
+        cand_frames = frames_of(x)
+        clip = jnp.concatenate([current[None], cand_frames], axis=0)  # [H+1, h, w, 3], o_hat[t] = o_t
+        return system.value.trajectory_score(params.value, clip, tokens), cand_frames
+
+    chunk = c if cfg.score_chunk == 0 else min(cfg.score_chunk, c)  # see SteerConfig.score_chunk
+    if chunk == c:
+        scores, frames = jax.vmap(decode_and_score)(per_candidate)
+    else:
+        scores, frames = jax.lax.map(decode_and_score, per_candidate, batch_size=None if chunk == 1 else chunk)
     if cfg.scorer == "oracle":
         gain = progress[:, -1] - system.env.privileged(env_state).progress
         scores = jnp.where(meth.oracle_progress, gain, scores)
