@@ -42,6 +42,18 @@ def main(args: Args) -> None:
     env = make_env(args.task, args.preset)
     t_start = time.time()
     rows = []
+    summary = {"substeps_per_control_step": env.cfg.substeps, "views": list(env.cfg.render.views),
+               "image": [env.cfg.render.height, env.cfg.render.width],
+               "anchor_playground_rtx4090_1024": {"state_env_steps_per_s": 64000, "pixels64_env_steps_per_s": 37000,
+                                                  "physics_steps_per_env_step": 4}}
+
+    def write():  # after every row: a run cut short by its time limit keeps what it measured
+        write_results("sim_throughput", rows, summary,
+                      run_meta("sim_throughput", args.preset, args.seed, time.time() - t_start,
+                               config=dataclasses.asdict(args)),
+                      args.results, columns=["variant", "batch", "control_steps_per_s", "physics_steps_per_s",
+                                             "median_ms", "p90_ms", "compile_s"])
+
     for render in (False, True):
         def rollout(states, actions):
             def body(s, a):
@@ -70,14 +82,7 @@ def main(args: Args) -> None:
                          "median_ms": 1000 * med / args.steps, "p90_ms": 1000 * float(np.percentile(times, 90)) / args.steps,
                          "calls": args.repeats, "compile_s": compile_s})
             print(rows[-1], flush=True)
-    summary = {"substeps_per_control_step": env.cfg.substeps, "views": list(env.cfg.render.views),
-               "image": [env.cfg.render.height, env.cfg.render.width],
-               "anchor_playground_rtx4090_1024": {"state_env_steps_per_s": 64000, "pixels64_env_steps_per_s": 37000,
-                                                  "physics_steps_per_env_step": 4}}
-    write_results("sim_throughput", rows, summary,
-                  run_meta("sim_throughput", args.preset, args.seed, time.time() - t_start, config=dataclasses.asdict(args)),
-                  args.results, columns=["variant", "batch", "control_steps_per_s", "physics_steps_per_s", "median_ms",
-                                         "p90_ms", "compile_s"])
+            write()
 
 
 if __name__ == "__main__":

@@ -77,7 +77,7 @@ def episode(rng):
 
 success, frames, progress = jax.device_get(episode(jax.random.key(0)))
 print("success:", bool(success), " final progress:", float(progress[-1]))
-mask = np.asarray(jax.jit(env.observe)(env.reset(jax.random.key(0))).view_mask)
+mask = np.asarray(obs.view_mask)  # which views the preset renders: the same for every state
 print("video:", write_video(f"{OUT}/expert_episode.gif", upscale(tile_views(frames[:, mask]), 3), fps=10))
 
 # %%

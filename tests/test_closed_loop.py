@@ -7,16 +7,24 @@ import jax
 import numpy as np
 import pytest
 
-from dreamsteer_jax.bundle import random_bundle
+from dreamsteer_jax.bundle import load_bundle, save_random_bundle
 from dreamsteer_jax.eval.closed_loop import run_episodes, summarize
 from dreamsteer_jax.models import text as text_lib
 from dreamsteer_jax.sim.env import make_env
-from dreamsteer_jax.steer.pipeline import SteerConfig, method, true_rollouts
+from dreamsteer_jax.steer.pipeline import method, method_config, true_rollouts
+
+
+# test_determinism runs `dreamsteer eval` on the same bundle kind, env, steering config and batch:
+# in one xdist group (run with --dist loadgroup) it finds this module's episode program in the
+# persistent compilation cache instead of compiling it twice more.
+pytestmark = pytest.mark.xdist_group("closed_loop")
 
 
 @pytest.fixture(scope="module")
-def setup():
-    cfg, system, params = random_bundle("tiny")
+def setup(tmp_path_factory):
+    path = tmp_path_factory.mktemp("tiny_bundle")
+    save_random_bundle(path, "tiny", seed=0)
+    cfg, system, params = load_bundle(str(path), "tiny")  # as `dreamsteer eval` loads it
     env = make_env("policy_train", dataclasses.replace(cfg.env, episode_length=10))
     return cfg, system, params, env
 
@@ -40,18 +48,18 @@ def test_oracle_rollout_equals_stepping_the_simulator(setup):
 def test_one_steered_episode_end_to_end(setup):
     cfg, system, params, env = setup
     tok = text_lib.Tokenizer.from_config(cfg.policy.text)
-    steer_cfg = SteerConfig(max_samples=3)
-    res = run_episodes(env, system, params, steer_cfg, cfg.execute_steps, tok,
-                       [method("full")[1], method("policy")[1]], 2, seed=0, rng_index=np.array([0, 0]))
+    steer_cfg, full = method_config("full", max_samples=2)  # as `dreamsteer eval --num-samples 2`
+    res = run_episodes(env, system, params, steer_cfg, cfg.execute_steps, tok, [full, method("policy")[1], full], 3,
+                       seed=0, rng_index=np.array([0, 0, 1]))
     n_steer = env.cfg.episode_length // cfg.execute_steps
-    assert res.chosen_source.shape == (2, n_steer)
-    assert res.scores.shape == (2, n_steer, steer_cfg.num_candidates)
+    assert res.chosen_source.shape == (3, n_steer)
+    assert res.scores.shape == (3, n_steer, steer_cfg.num_candidates)
     assert (res.chosen_source[1] == 0).all()  # "policy" always executes the first policy sample
     best = np.argmax(res.scores[0], -1)  # "full" executes the best-scored candidate each step
     k = steer_cfg.max_samples
     np.testing.assert_array_equal(res.chosen_source[0], np.where(best < k, best, 100 + best - k))
     assert res.target_object[0] == res.target_object[1]  # paired: the same initial scene
     summary = summarize(env, res)
-    assert summary["overall"]["trials"] == 2
-    with pytest.raises(ValueError, match="num_samples: expected in \\[1, 3\\], got 4"):
-        run_episodes(env, system, params, steer_cfg, cfg.execute_steps, tok, method("full")[1], 1, num_samples=4)
+    assert summary["overall"]["trials"] == 3
+    with pytest.raises(ValueError, match="num_samples: expected in \\[1, 2\\], got 3"):
+        run_episodes(env, system, params, steer_cfg, cfg.execute_steps, tok, full, 1, num_samples=3)

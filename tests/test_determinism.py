@@ -7,6 +7,10 @@ through the real CLI (``cli.main(["eval", ...])``). To keep CPU time reasonable 
 episode is shortened to 10 control steps (2 steering steps) inside the child process, and the
 per-episode arrays are captured by wrapping ``eval.closed_loop.run_episodes`` (the function the CLI
 calls). GPU tolerances are documented in docs/determinism.md.
+
+The bundle kind, task, episode length, K and batch match test_closed_loop's steered episode, and both
+modules share an xdist group: with ``--dist loadgroup`` the children load that compiled episode
+program from the persistent compilation cache rather than compiling it again.
 """
 
 from __future__ import annotations
@@ -38,7 +42,7 @@ CHILD = textwrap.dedent(
     closed_loop.run_episodes = spy
     from dreamsteer_jax.cli import main
     bundle, method, seed, out = sys.argv[1:5]
-    main(["eval", "--preset", "tiny", "--checkpoints", bundle, "--method", method, "--task", "heldout_ood",
+    main(["eval", "--preset", "tiny", "--checkpoints", bundle, "--method", method, "--task", "policy_train",
           "--trials", "3", "--seed", seed, "--num-samples", "2", "--json"])
     res = captured["result"]
     np.savez(out, **{f.name: np.asarray(getattr(res, f.name)) for f in dataclasses.fields(res)
@@ -57,6 +61,9 @@ def run_eval(bundle: str, method: str, seed: int, out: str) -> dict:
     summary = json.loads(proc.stdout[proc.stdout.index("{"):])
     summary.pop("wall_s")
     return summary
+
+
+pytestmark = pytest.mark.xdist_group("closed_loop")
 
 
 @pytest.fixture(scope="module")

@@ -165,7 +165,7 @@ def test_actions_move_the_end_effector_and_gripper(fns, states):
 
 
 def test_nan_action_is_sanitised_inside_jit(fns, states):
-    s = fns["step"](_one(states, 0), jnp.full((7,), jnp.nan))
+    s = fns["step"](_one(states, 0), jnp.full((7,), jnp.nan, jnp.float32))  # not weakly typed: reuses the compiled step
     assert np.all(np.isfinite(np.asarray(s.data.qpos)))
 
 

@@ -9,6 +9,11 @@ from dreamsteer_jax.sim.env import make_env
 from dreamsteer_jax.steer.primitives import PRIMITIVE_NAMES
 
 
+# Notebook 01 resets the same scene with the same key type: on one worker (--dist loadgroup) one of
+# the two finds the compiled reset in the persistent cache.
+pytestmark = pytest.mark.xdist_group("policy_train_scene")
+
+
 @pytest.fixture(scope="module")
 def env():
     return make_env("policy_train", "tiny")
@@ -16,7 +21,7 @@ def env():
 
 @pytest.fixture(scope="module")
 def state(env):
-    return jax.jit(env.reset)(jax.random.PRNGKey(3))
+    return jax.jit(env.reset)(jax.random.key(3))  # as notebook 01: one compiled reset
 
 
 @pytest.fixture(scope="module")
@@ -39,6 +44,9 @@ def test_expert_solves_policy_train_episodes():
     assert set(result["per_object"]) <= set(make_env("policy_train", "tiny").object_names)
 
 
+# Compiles a second scene's episode program (about 2.5 CPU minutes): opt-in (DREAMSTEER_SLOW_TESTS=1).
+# results/expert_success.json (`dreamsteer expert`) measures the expert on every held-out object.
+@pytest.mark.slow
 def test_expert_solves_a_thin_heldout_object():
     env = make_env("heldout_ood/phone", "tiny")
     final, info = X.run_episodes(env, X.expert_action, jax.random.split(jax.random.PRNGKey(2), 2), X.ExpertNoise())

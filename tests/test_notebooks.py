@@ -22,7 +22,12 @@ EXPECTED = {
 SLOW = {"02_world_model.py", "03_steering.py"}
 
 
-@pytest.mark.parametrize("path", [pytest.param(p, marks=pytest.mark.slow) if p.name in SLOW else p for p in NOTEBOOKS],
+# 01 resets and steps the policy_train scene as test_expert does: same xdist group (--dist loadgroup).
+MARKS = {"01_scene.py": pytest.mark.xdist_group("policy_train_scene")}
+
+
+@pytest.mark.parametrize("path", [pytest.param(p, marks=[pytest.mark.slow] if p.name in SLOW else
+                                               [MARKS[p.name]] if p.name in MARKS else []) for p in NOTEBOOKS],
                          ids=[p.name for p in NOTEBOOKS])
 def test_notebook_runs(path, tmp_path, monkeypatch):
     monkeypatch.setenv("DREAMSTEER_PRESET", "tiny")

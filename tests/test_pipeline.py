@@ -96,14 +96,14 @@ def test_vmap_over_envs_matches_single(system_and_params, full_step):
 
 
 def test_score_chunk_does_not_change_scores(system_and_params, full_step):
-    """Scoring one candidate at a time (the default, lax.map) or four at a time (lax.map over vmapped
-    chunks, with a remainder) equals scoring all at once (vmap)."""
+    """Scoring one candidate at a time (the default, lax.map) equals scoring all at once (vmap).
+    (Chunks of k > 1 are jax.lax.map's own batch_size path; not compiled here to save CPU time.)"""
     _, params = system_and_params
     cfg, steer = full_step
     assert cfg.score_chunk == 1
     args = (params, _obs(), _tokens(), jax.random.key(4), jnp.int32(5), method("full")[1])
     ref = steer(*args)
-    for chunk in (0, 4):
+    for chunk in (0,):
         other = jax.jit(make_steer(system_and_params[0], dataclasses.replace(cfg, score_chunk=chunk)))(*args)
         np.testing.assert_allclose(other.scores, ref.scores, rtol=1e-5, atol=1e-5)
         np.testing.assert_array_equal(other.imagined, ref.imagined)

@@ -239,3 +239,21 @@ def test_time_limit_stops_early_saves_and_resumes(tmp_path):
     assert hist2[0]["step"] > stopped and hist2[-1]["step"] == CFG.steps
     with pytest.raises(ValueError, match="time_limit_s"):
         dataclasses.replace(CFG, time_limit_s=0.0)
+
+
+def test_restored_state_is_uncommitted_like_a_fresh_one(tmp_path):
+    """Orbax hands back device-committed arrays; the trainer's fresh state is uncommitted. Restored
+    leaves must match, or every jitted update compiles again after a resume (a new argument mapping)."""
+    state = {"w": jnp.arange(6.0).reshape(2, 3), "step": jnp.zeros((), jnp.int32), "key": jax.random.key(0)}
+    manager = checkpoint.make_manager(str(tmp_path / "ckpt"), 2)
+    checkpoint.save_state(manager, 3, state)
+    manager.wait_until_finished()
+    step, restored = checkpoint.restore_latest(manager, state)
+    assert step == 3
+    for fresh, back in zip(jax.tree.leaves(state), jax.tree.leaves(restored)):
+        assert not fresh.committed and not back.committed
+    np.testing.assert_array_equal(restored["w"], state["w"])
+    f = jax.jit(lambda s: s["w"].sum() + s["step"])
+    f(state)
+    f(restored)
+    assert f._cache_size() == 1

@@ -67,6 +67,15 @@ def _from_storable(stored, template):
     )
 
 
+def _match_commitment(stored, template):
+    """Orbax returns arrays committed to a device. Where the template's array is uncommitted (the
+    trainer's own state, made with ``jnp.array``), a committed one changes the argument mapping of
+    every jitted update, which then compiles again after a resume; give such leaves fresh
+    uncommitted buffers (one host round trip at restore). Sharded templates keep orbax's arrays."""
+    return jax.tree.map(
+        lambda s, t: jnp.asarray(np.asarray(s)) if isinstance(t, jax.Array) and not t.committed else s, stored, template)
+
+
 def _abstract(tree):
     """ShapeDtypeStructs (with shardings) of a concrete pytree, used as the restore target."""
     return jax.tree.map(ocp.utils.to_shape_dtype_struct, _to_storable(tree))
@@ -185,7 +194,7 @@ def restore_latest(manager: ocp.CheckpointManager, template: Any) -> tuple[int, 
         diff = tree_difference(stored, target)
         if diff is not None:  # orbax restored into the target's tree; shapes are checked by it too
             raise CheckpointMismatchError(f"checkpoint step {step} in {manager.directory}: {diff}")
-        return int(step), _from_storable(stored, template)
+        return int(step), _from_storable(_match_commitment(stored, _to_storable(template)), template)
     return None
 
 

@@ -9,6 +9,8 @@
 # Without "build", BUNDLE names a bundle folder carried to the machine. Everything lands in $OUT:
 # results.tar (the results/ files), log.txt, and for "build" the bundle as sim_bundle.tar.part-*
 # (15 MB pieces: `cat sim_bundle.tar.part-* | tar -x -C runs`).
+# Knobs: T_<STAGE> limits (s), TRIALS / ORACLE_TRIALS / POLICY_TRIALS / PROBE_STATES, TABLE_BATCH
+# (closed-loop environments per compiled batch of the tables, default 256), SIM_BATCHES.
 set -o pipefail
 . experiments/gpu/setup.sh || exit 1
 R=/tmp/results; mkdir -p $R
@@ -24,7 +26,7 @@ if has build; then
   [ -f /tmp/sim_bundle/bundle.json ] && tar -C /tmp -cf - sim_bundle | split -b 15M - "$OUT/sim_bundle.tar.part-"
   rm -rf /tmp/sim_data; BUNDLE=/tmp/sim_bundle
 fi
-TABLES="python3 experiments/steering_tables.py --checkpoints $BUNDLE --results $R"
+TABLES="python3 experiments/steering_tables.py --checkpoints $BUNDLE --results $R --batch ${TABLE_BATCH:-256}"
 has probe && stage ${T_PROBE:-90} python3 experiments/imagination_quality.py --checkpoints $BUNDLE \
   --states ${PROBE_STATES:-256} --results $R
 has policy && stage ${T_POLICY:-120} python3 experiments/policy_quality.py --checkpoints $BUNDLE \
@@ -35,6 +37,6 @@ has instruction && stage ${T_INSTR:-200} $TABLES --tables instruction_following 
 has proposal && stage ${T_PROP:-200} $TABLES --tables proposal_count --k-trials ${TRIALS:-100}
 has latency && stage ${T_LAT:-120} python3 experiments/latency.py --checkpoints $BUNDLE --results $R
 has bench && stage ${T_BENCH:-400} bash benchmarks/gpu_bench.sh $R
-has sim && stage ${T_SIM:-60} python3 benchmarks/sim_throughput.py --batches ${SIM_BATCHES:-"1024 4096"} --steps 10 \
+has sim && stage ${T_SIM:-60} python3 benchmarks/sim_throughput.py --batches ${SIM_BATCHES:-1024 4096} --steps 10 \
   --repeats 2 --results $R
 ls -la "$OUT"
