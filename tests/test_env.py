@@ -8,7 +8,6 @@ import jax.numpy as jnp
 import mujoco
 import numpy as np
 import pytest
-from mujoco import mjx
 
 from dreamsteer_jax.sim import env as E
 from dreamsteer_jax.sim import kinematics as K
@@ -31,7 +30,7 @@ def fns(env):
         vstep=jax.jit(jax.vmap(env.step)),
         joint=jax.jit(env.step_joint_targets),
         priv=jax.jit(env.privileged),
-        forward=jax.jit(lambda s: s.replace(data=mjx.forward(env.mjx_model, s.data))),
+        forward=jax.jit(env.recompute_positions),
         observe=jax.jit(env.observe),
         rollout=jax.jit(functools.partial(E.rollout, env)),
     )
@@ -97,6 +96,27 @@ def test_reset_deterministic_per_rng_and_random_across(env, states):
         parked = env.info.colour_geoms[1 - k, 0]
         assert float(states.geom_rgba[b, parked, 3]) == 0.0
     assert not bool(np.any(np.asarray(states.success))) and not bool(np.any(np.asarray(states.contact)))
+
+
+def test_reset_positions_match_a_full_forward(env, fns, states):
+    """reset computes poses and contacts only (Env._positions); a full mjx.forward of the same state
+    gives the same poses, contacts and observation, and stepping either gives the same state (up to
+    float32 round-off: the two are different compiled programs)."""
+    from mujoco import mjx
+
+    # Both batched: MJX's collision returns a different contact set for a batch than for one
+    # environment (box-on-plane contacts; the physics agree within the tolerances of the vmap test).
+    s = states
+    full = jax.jit(jax.vmap(lambda st: st.replace(data=mjx.forward(env.mjx_model, st.data))))(states)
+    for field in ("geom_xpos", "geom_xmat", "cam_xpos", "cam_xmat", "xpos"):
+        np.testing.assert_allclose(getattr(s.data, field), getattr(full.data, field), atol=1e-6, err_msg=field)
+    np.testing.assert_allclose(s.data._impl.contact.dist, full.data._impl.contact.dist, atol=1e-6)
+    np.testing.assert_array_equal(s.data._impl.contact.geom1, full.data._impl.contact.geom1)
+    img = [np.asarray(fns["observe"](_one(x, 1)).images, int) for x in (s, full)]
+    diff = np.abs(img[0] - img[1])
+    assert diff.max() <= 2 and (diff > 0).mean() < 1e-3, (diff.max(), (diff > 0).mean())
+    a = jnp.tile(jnp.array([[0.02, 0.0, -0.02, 0.0, 0.0, 0.0, 1.0]], jnp.float32), (4, 1))
+    np.testing.assert_allclose(fns["vstep"](s, a).data.qpos, fns["vstep"](full, a).data.qpos, atol=1e-5)
 
 
 def test_layout_footprints_do_not_overlap():

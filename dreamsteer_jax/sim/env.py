@@ -335,7 +335,7 @@ class Env:
             qpos=qpos, ctrl=ctrl, xfrc_applied=xfrc,
             mocap_pos=jnp.concatenate([rec_xy, jnp.zeros((self.num_receptacles, 1))], -1),
             mocap_quat=_yaw_quat(rec_yaw))
-        data = mjx.forward(self.mjx_model, data)
+        data = self._positions(data)
 
         colour = jnp.asarray(self._obj_rgba)[jnp.maximum(slot_object, 0)]
         if self.task.random_colours:
@@ -356,6 +356,20 @@ class Env:
             receptacle=rec, slot_object=slot_object, geom_rgba=rgba,
             joint_target=jnp.concatenate([q_arm, jnp.zeros((1,))]).astype(jnp.float32),
             contact=jnp.zeros((), bool), success=jnp.zeros((), bool))
+
+    def _positions(self, data: mjx.Data) -> mjx.Data:
+        """Body, geom and camera poses and contacts from ``qpos`` / mocap poses: everything
+        ``observe`` and ``privileged`` read. ``mjx.step`` recomputes all of ``mjx.forward`` from
+        qpos/qvel, so a state that has not been stepped needs no more (bit-identical trajectories;
+        tests/test_env.py checks it against a full forward). Skipping the dynamics and constraint
+        solver halves the CPU compile time of reset's own program."""
+        m = self.mjx_model
+        return mjx.collision(m, mjx.camlight(m, mjx.kinematics(m, data)))
+
+    def recompute_positions(self, state: EnvState) -> EnvState:
+        """``state`` with poses and contacts recomputed from its qpos: for states edited by hand
+        (objects placed, fingers set) before ``observe`` / ``privileged``."""
+        return state.replace(data=self._positions(state.data))
 
     # ------------------------------------------------------------------ step
 
