@@ -98,25 +98,24 @@ def test_reset_deterministic_per_rng_and_random_across(env, states):
     assert not bool(np.any(np.asarray(states.success))) and not bool(np.any(np.asarray(states.contact)))
 
 
-def test_reset_positions_match_a_full_forward(env, fns, states):
+def test_reset_positions_match_a_full_forward(env, fns):
     """reset computes poses and contacts only (Env._positions); a full mjx.forward of the same state
     gives the same poses, contacts and observation, and stepping either gives the same state (up to
-    float32 round-off: the two are different compiled programs)."""
+    float32 round-off: the two are different compiled programs). Single environments: MJX's
+    collision returns a different contact set for a vmapped batch (box-on-plane contacts)."""
     from mujoco import mjx
 
-    # Both batched: MJX's collision returns a different contact set for a batch than for one
-    # environment (box-on-plane contacts; the physics agree within the tolerances of the vmap test).
-    s = states
-    full = jax.jit(jax.vmap(lambda st: st.replace(data=mjx.forward(env.mjx_model, st.data))))(states)
+    s = jax.jit(env.reset)(jax.random.key(3))  # the reset test_expert and notebook 01 compile
+    full = jax.jit(lambda st: st.replace(data=mjx.forward(env.mjx_model, st.data)))(s)
     for field in ("geom_xpos", "geom_xmat", "cam_xpos", "cam_xmat", "xpos"):
         np.testing.assert_allclose(getattr(s.data, field), getattr(full.data, field), atol=1e-6, err_msg=field)
     np.testing.assert_allclose(s.data._impl.contact.dist, full.data._impl.contact.dist, atol=1e-6)
     np.testing.assert_array_equal(s.data._impl.contact.geom1, full.data._impl.contact.geom1)
-    img = [np.asarray(fns["observe"](_one(x, 1)).images, int) for x in (s, full)]
+    img = [np.asarray(fns["observe"](x).images, int) for x in (s, full)]
     diff = np.abs(img[0] - img[1])
     assert diff.max() <= 2 and (diff > 0).mean() < 1e-3, (diff.max(), (diff > 0).mean())
-    a = jnp.tile(jnp.array([[0.02, 0.0, -0.02, 0.0, 0.0, 0.0, 1.0]], jnp.float32), (4, 1))
-    np.testing.assert_allclose(fns["vstep"](s, a).data.qpos, fns["vstep"](full, a).data.qpos, atol=1e-5)
+    a = jnp.array([0.02, 0.0, -0.02, 0.0, 0.0, 0.0, 1.0], jnp.float32)
+    np.testing.assert_allclose(fns["step"](s, a).data.qpos, fns["step"](full, a).data.qpos, atol=1e-5)
 
 
 def test_layout_footprints_do_not_overlap():
