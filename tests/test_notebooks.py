@@ -18,16 +18,16 @@ EXPECTED = {
 
 
 # 02 and 03 each compile the world model's imagination (and 03 a closed-loop episode) for minutes on a
-# cold CPU cache: opt-in (DREAMSTEER_SLOW_TESTS=1); 01 always runs.
-SLOW = {"02_world_model.py", "03_steering.py"}
+# cold CPU cache: opt-in (DREAMSTEER_SLOW_TESTS=1); 01 always runs, in test_expert's xdist group
+# (--dist loadgroup): both reset and step the policy_train scene.
+MARKS = {
+    "01_scene.py": pytest.mark.xdist_group("policy_train_scene"),
+    "02_world_model.py": pytest.mark.slow,
+    "03_steering.py": pytest.mark.slow,
+}
 
 
-# 01 resets and steps the policy_train scene as test_expert does: same xdist group (--dist loadgroup).
-MARKS = {"01_scene.py": pytest.mark.xdist_group("policy_train_scene")}
-
-
-@pytest.mark.parametrize("path", [pytest.param(p, marks=[pytest.mark.slow] if p.name in SLOW else
-                                               [MARKS[p.name]] if p.name in MARKS else []) for p in NOTEBOOKS],
+@pytest.mark.parametrize("path", [pytest.param(p, marks=MARKS.get(p.name, ())) for p in NOTEBOOKS],
                          ids=[p.name for p in NOTEBOOKS])
 def test_notebook_runs(path, tmp_path, monkeypatch):
     monkeypatch.setenv("DREAMSTEER_PRESET", "tiny")

@@ -165,12 +165,18 @@ def imagine_latents(system: SteerSystem, params: SteerParams, obs: Observation, 
     return wm_lib.rollout_candidates(params.world_model, z0[None], context_controls, actions, obs.view_mask)
 
 
+def _decode_frame_view(system: SteerSystem, params: SteerParams, zt: Float[Array, "V P Dx"], view: int
+                       ) -> UInt8[Array, "h w 3"]:
+    """One frame's ``view``. The decoder works frame by frame (``[N, P, Dx] -> [N, h, w, 3]`` for
+    any N), so only that view's latents are decoded: decoding all V and slicing afterwards costs V
+    times the memory (XLA does not push the slice through the convolutions)."""
+    return to_uint8(system.vision.decode(params.vision, zt[view:view + 1])[0])
+
+
 def decode_view(system: SteerSystem, params: SteerParams, z: Float[Array, "C H V P Dx"], view: int
                 ) -> UInt8[Array, "C H h w 3"]:
-    """Decoded frames of one view. The decoder works frame by frame (``[V, P, Dx] -> [V, h, w, 3]``
-    for any V), so only the kept view's latents are decoded: decoding all V and slicing afterwards
-    costs V times the memory (XLA does not push the slice through the convolutions)."""
-    return to_uint8(jax.vmap(jax.vmap(lambda zt: system.vision.decode(params.vision, zt[view:view + 1])[0]))(z))
+    """Decoded frames of one view of every candidate's rollout."""
+    return jax.vmap(jax.vmap(lambda zt: _decode_frame_view(system, params, zt, view)))(z)
 
 
 def true_rollouts(env, env_state, actions: Float[Array, "C H 7"]):
@@ -196,21 +202,21 @@ def score_candidates(system: SteerSystem, cfg: SteerConfig, params: SteerParams,
     c = cands.actions.shape[0]
     if cfg.scorer == "none":
         return jnp.zeros((c,), jnp.float32), None
-    current = obs.images[cfg.score_view]
+    view = cfg.score_view
+    current = obs.images[view]
     if cfg.scorer == "world_model":
         z0 = system.vision.encode(params.vision, obs.images)  # [V, P, Dx]
-        z_hat = imagine_latents(system, params, obs, z0, cands.actions)  # [C, H, V, P, Dx]
+        per_candidate = imagine_latents(system, params, obs, z0, cands.actions)  # [C, H, V, P, Dx]
         if cfg.reconstruct_current:
-            current = to_uint8(system.vision.decode(params.vision, z0[cfg.score_view:cfg.score_view + 1])[0])
-        frames_of = lambda z_c: decode_view(system, params, z_c[None], cfg.score_view)[0]  # noqa: E731
-        per_candidate = z_hat
+            current = _decode_frame_view(system, params, z0, view)
+        frames_of = jax.vmap(lambda zt: _decode_frame_view(system, params, zt, view))  # [H, ...] -> [H, h, w, 3]
     else:
         if env_state is None or system.env is None:
             raise ValueError("scorer 'oracle' rolls candidates out in the true simulator: it needs system.env "
                              "and env_state")
         frames, progress = true_rollouts(system.env, env_state, cands.actions)
+        per_candidate = frames[:, :, view]  # [C, H, h, w, 3]
         frames_of = lambda f: f  # noqa: E731
-        per_candidate = frames[:, :, cfg.score_view]
 
     def decode_and_score(x):
         """One candidate's scored frames [H, h, w, 3] and its trajectory score."""
@@ -218,11 +224,8 @@ def score_candidates(system: SteerSystem, cfg: SteerConfig, params: SteerParams,
         clip = jnp.concatenate([current[None], cand_frames], axis=0)  # [H+1, h, w, 3], o_hat[t] = o_t
         return system.value.trajectory_score(params.value, clip, tokens), cand_frames
 
-    chunk = c if cfg.score_chunk == 0 else min(cfg.score_chunk, c)  # see SteerConfig.score_chunk
-    if chunk == c:
-        scores, frames = jax.vmap(decode_and_score)(per_candidate)
-    else:
-        scores, frames = jax.lax.map(decode_and_score, per_candidate, batch_size=None if chunk == 1 else chunk)
+    chunk = c if cfg.score_chunk == 0 else cfg.score_chunk  # see SteerConfig.score_chunk
+    scores, frames = jax.lax.map(decode_and_score, per_candidate, batch_size=chunk if chunk > 1 else None)
     if cfg.scorer == "oracle":
         gain = progress[:, -1] - system.env.privileged(env_state).progress
         scores = jnp.where(meth.oracle_progress, gain, scores)

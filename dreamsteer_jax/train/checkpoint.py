@@ -194,7 +194,7 @@ def restore_latest(manager: ocp.CheckpointManager, template: Any) -> tuple[int, 
         diff = tree_difference(stored, target)
         if diff is not None:  # orbax restored into the target's tree; shapes are checked by it too
             raise CheckpointMismatchError(f"checkpoint step {step} in {manager.directory}: {diff}")
-        return int(step), _from_storable(_match_commitment(stored, _to_storable(template)), template)
+        return int(step), _from_storable(_match_commitment(stored, template), template)
     return None
 
 
