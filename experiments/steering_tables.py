@@ -59,8 +59,12 @@ def pick_episodes(env, seed: int, per_object: int, objects: list[str]):
 
 
 def run_table(env, system, params, cfg, tokenizer, methods, episodes_per_object, scorer, batch, seed, max_samples=5,
-              num_samples=5):
-    """Rows (method, object, trials, successes, contacts...) for ``methods`` sharing one compile."""
+              num_samples=5, on_rows=None):
+    """Rows (method, object, trials, successes, contacts...) for ``methods`` sharing one compile.
+
+    Methods run one after another from the same initial scenes; ``on_rows(rows_so_far)`` is called
+    after each, so a run cut short keeps the methods it finished. Returns (rows, wall seconds).
+    """
     import numpy as np
 
     from dreamsteer_jax.eval.closed_loop import run_episodes
@@ -68,21 +72,26 @@ def run_table(env, system, params, cfg, tokenizer, methods, episodes_per_object,
     from dreamsteer_jax.steer.pipeline import SteerConfig, method
 
     steer_cfg = SteerConfig(scorer=scorer, max_samples=max_samples)
-    plan = [(m, o, i) for m in methods for o, idx in episodes_per_object.items() for i in idx]
-    t0 = time.time()
-    res = run_episodes(env, system, params, steer_cfg, cfg.execute_steps, tokenizer, [method(m)[1] for m, _, _ in plan],
-                       len(plan), seed=seed, num_samples=num_samples, batch=batch,
-                       rng_index=np.array([i for _, _, i in plan]))
-    wall = time.time() - t0
-    rows = []
+    objects = list(episodes_per_object)
+    rng_index = np.concatenate([episodes_per_object[o] for o in objects])
+    object_of = np.concatenate([[o] * len(episodes_per_object[o]) for o in objects])
+    rows, wall = [], 0.0
     for m in methods:
-        for o in episodes_per_object:
-            sel = np.array([pm == m and po == o for pm, po, _ in plan])
+        t0 = time.time()
+        res = run_episodes(env, system, params, steer_cfg, cfg.execute_steps, tokenizer, method(m)[1], len(rng_index),
+                           seed=seed, num_samples=num_samples, batch=batch, rng_index=rng_index)
+        wall += time.time() - t0
+        for o in objects:
+            sel = object_of == o
             s, c = res.success[sel], res.contact[sel]
             rows.append({"method": m, "object": o, **rate_row(int(s.sum()), int(sel.sum())),
                          "contacts": int(c.sum()), "contact_rate": float(c.mean()),
                          "mean_final_progress": float(res.final_progress[sel].mean()),
                          "policy_choice_rate": float((res.chosen_source[sel] < 100).mean())})
+        print(f"{m}: {len(rng_index)} episodes in {time.time() - t0:.1f} s (first includes compile), "
+              f"success {res.success.mean():.3f}, contact {res.contact.mean():.3f}", flush=True)
+        if on_rows is not None:
+            on_rows(rows)
     return rows, wall
 
 
@@ -118,42 +127,56 @@ def main(args: Args) -> None:
         env = make_env("heldout_ood", cfg.env)
         objs = [o for o in ("phone", "mustard", "whiteboard_eraser", "blue_tape") if o in env.object_names]
         eps = pick_episodes(env, args.seed, args.trials, objs)
-        rows, w1 = run_table(env, system, params, cfg, tok, LEARNED, eps, "world_model", args.batch, args.seed)
-        w2 = 0.0
+        walls = {}
+
+        def write_ood(rows):
+            avg = average_rows(rows)
+            summary = {r["method"]: {"rate": r["rate"], "ci95": r["ci95"]} for r in avg}
+            summary.update(wall_learned_s=walls.get("learned", 0.0), wall_oracles_s=walls.get("oracles", 0.0),
+                           paper={"policy": 0.2375, "policy+steer": 0.425, "random": 0.0, "primitives+steer": 0.0,
+                                  "full": 0.6625})
+            write_results("ood_objects", rows + avg, summary, meta("ood_objects", t0), args.results, columns=cols)
+            return summary
+
+        rows, walls["learned"] = run_table(env, system, params, cfg, tok, LEARNED, eps, "world_model", args.batch,
+                                           args.seed, on_rows=write_ood)
         if o_trials:
             eps_o = {o: i[:o_trials] for o, i in eps.items()}
-            orows, w2 = run_table(env, system, params, cfg, tok, ORACLES, eps_o, "oracle", args.batch, args.seed)
+            orows, walls["oracles"] = run_table(env, system, params, cfg, tok, ORACLES, eps_o, "oracle", args.batch,
+                                                args.seed, on_rows=lambda r: write_ood(rows + r))
             rows += orows
-        avg = average_rows(rows)
-        summary = {r["method"]: {"rate": r["rate"], "ci95": r["ci95"]} for r in avg}
-        summary.update(wall_learned_s=w1, wall_oracles_s=w2,
-                       paper={"policy": 0.2375, "policy+steer": 0.425, "random": 0.0, "primitives+steer": 0.0,
-                              "full": 0.6625})
-        write_results("ood_objects", rows + avg, summary, meta("ood_objects", t0), args.results, columns=cols)
-        print(summary, flush=True)
+        print(write_ood(rows), flush=True)
 
     if "instruction_following" in args.tables:
         t0 = time.time()
         env = make_env("instruction_following", cfg.env)
         targets = [o for o in ("sponge", "banana", "pencil_case", "apple") if o in env.object_names]
         eps = pick_episodes(env, args.seed + 1, args.trials, targets)
-        rows, w1 = run_table(env, system, params, cfg, tok, ("policy", "full"), eps, "world_model", args.batch,
-                             args.seed + 1)
-        w2 = 0.0
+        walls = {}
+
+        def write_instr(rows):
+            rows = [dict(r) for r in rows]
+            for r in rows:  # the paper's metric is contact / grasp attempt on the named object
+                r.update({"contact_" + k: v for k, v in rate_row(r["contacts"], r["trials"]).items()
+                          if k in ("rate", "ci95")})
+            avg = average_rows(rows, key="contacts")
+            summary = {r["method"]: {"contact_rate": r["rate"], "ci95": r["ci95"]} for r in avg}
+            summary.update(wall_s=sum(walls.values()), paper={"policy": 0.3875, "full": 0.5625})
+            write_results("instruction_following", rows + avg, summary, meta("instruction_following", t0),
+                          args.results,
+                          columns=["method", "object", "trials", "contacts", "contact_rate", "contact_ci95",
+                                   "successes", "rate", "ci95", "mean_final_progress"],
+                          notes="`average` rows pool contacts (the paper's metric) over the four scenes.")
+            return summary
+
+        rows, walls["learned"] = run_table(env, system, params, cfg, tok, ("policy", "full"), eps, "world_model",
+                                           args.batch, args.seed + 1, on_rows=write_instr)
         if o_trials:
-            orows, w2 = run_table(env, system, params, cfg, tok, ORACLES, {o: i[:o_trials] for o, i in eps.items()},
-                                  "oracle", args.batch, args.seed + 1)
+            orows, walls["oracles"] = run_table(env, system, params, cfg, tok, ORACLES,
+                                                {o: i[:o_trials] for o, i in eps.items()}, "oracle", args.batch,
+                                                args.seed + 1, on_rows=lambda r: write_instr(rows + r))
             rows += orows
-        for r in rows:  # the paper's metric is contact / grasp attempt on the named object
-            r.update({"contact_" + k: v for k, v in rate_row(r["contacts"], r["trials"]).items() if k in ("rate", "ci95")})
-        avg = average_rows(rows, key="contacts")
-        summary = {r["method"]: {"contact_rate": r["rate"], "ci95": r["ci95"]} for r in avg}
-        summary.update(wall_s=w1 + w2, paper={"policy": 0.3875, "full": 0.5625})
-        write_results("instruction_following", rows + avg, summary, meta("instruction_following", t0), args.results,
-                      columns=["method", "object", "trials", "contacts", "contact_rate", "contact_ci95", "successes",
-                               "rate", "ci95", "mean_final_progress"],
-                      notes="`average` rows pool contacts (the paper's metric) over the four scenes.")
-        print(summary, flush=True)
+        print(write_instr(rows), flush=True)
 
     if "proposal_count" in args.tables:
         t0 = time.time()
@@ -171,8 +194,8 @@ def main(args: Args) -> None:
                                rng_index=idx)
             rows.append({"method": "full", "object": args.k_object, "k": k, **rate_row(int(res.success.sum()), len(idx))})
             print(rows[-1], flush=True)
-        write_results("proposal_count", rows, {str(r["k"]): r["rate"] for r in rows}, meta("proposal_count", t0),
-                      args.results, columns=["method", "object", "k", "trials", "successes", "rate", "ci95"])
+            write_results("proposal_count", rows, {str(r["k"]): r["rate"] for r in rows}, meta("proposal_count", t0),
+                          args.results, columns=["method", "object", "k", "trials", "successes", "rate", "ci95"])
 
 
 if __name__ == "__main__":
