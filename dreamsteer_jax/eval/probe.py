@@ -25,8 +25,8 @@ import jax.numpy as jnp
 import numpy as np
 
 from dreamsteer_jax.steer.candidates import build_candidates, gripper_command_of
-from dreamsteer_jax.steer.pipeline import (SteerConfig, SteerParams, SteerSystem, to_uint8, decode_view, imagine_latents,
-                                          true_rollouts)
+from dreamsteer_jax.steer.pipeline import (SteerConfig, SteerParams, SteerSystem, decode_frame_view, decode_view,
+                                          imagine_latents, score_frames, true_rollouts)
 
 
 def make_probe(env, system: SteerSystem, cfg: SteerConfig):
@@ -46,15 +46,14 @@ def make_probe(env, system: SteerSystem, cfg: SteerConfig):
         v = cfg.score_view
         real = images[:, :, v]
         imagined = decode_view(system, params, z_hat, v)
-        clip = lambda first, rest: jnp.concatenate(  # noqa: E731
-            [jnp.broadcast_to(first, (rest.shape[0], 1, *rest.shape[2:])), rest], 1)
-        current_imagined = (to_uint8(system.vision.decode(params.vision, z0)[v]) if cfg.reconstruct_current
+        current_imagined = (decode_frame_view(system, params, z0, v) if cfg.reconstruct_current
                             else obs.images[v])  # as steer.pipeline scores it
-        score = jax.vmap(system.value.trajectory_score, in_axes=(None, 0, None))
+        score = lambda current, frames: jax.vmap(  # noqa: E731
+            lambda f: score_frames(system, params, current, f, tokens))(frames)
         return dict(
             mse_world_model=mse(z_hat), mse_copy_last=mse(jnp.broadcast_to(z0, z_true.shape)),
-            score_real=score(params.value, clip(obs.images[v], real), tokens),
-            score_imagined=score(params.value, clip(current_imagined, imagined), tokens),
+            score_real=score(obs.images[v], real),
+            score_imagined=score(current_imagined, imagined),
             gain=progress[:, -1] - env.privileged(state).progress, real=real, imagined=imagined,
             source=cands.source,
         )

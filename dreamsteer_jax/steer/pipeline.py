@@ -165,7 +165,7 @@ def imagine_latents(system: SteerSystem, params: SteerParams, obs: Observation, 
     return wm_lib.rollout_candidates(params.world_model, z0[None], context_controls, actions, obs.view_mask)
 
 
-def _decode_frame_view(system: SteerSystem, params: SteerParams, zt: Float[Array, "V P Dx"], view: int
+def decode_frame_view(system: SteerSystem, params: SteerParams, zt: Float[Array, "V P Dx"], view: int
                        ) -> UInt8[Array, "h w 3"]:
     """One frame's ``view``. The decoder works frame by frame (``[N, P, Dx] -> [N, h, w, 3]`` for
     any N), so only that view's latents are decoded: decoding all V and slicing afterwards costs V
@@ -176,7 +176,15 @@ def _decode_frame_view(system: SteerSystem, params: SteerParams, zt: Float[Array
 def decode_view(system: SteerSystem, params: SteerParams, z: Float[Array, "C H V P Dx"], view: int
                 ) -> UInt8[Array, "C H h w 3"]:
     """Decoded frames of one view of every candidate's rollout."""
-    return jax.vmap(jax.vmap(lambda zt: _decode_frame_view(system, params, zt, view)))(z)
+    return jax.vmap(jax.vmap(lambda zt: decode_frame_view(system, params, zt, view)))(z)
+
+
+def score_frames(system: SteerSystem, params: SteerParams, current: UInt8[Array, "h w 3"],
+                 frames: UInt8[Array, "H h w 3"], tokens: Int[Array, "L"]) -> Float[Array, ""]:
+    """The value model's trajectory score of one candidate: its H frames after the current frame
+    (clip o_hat[0] = o_t, o_hat[1..H]), summed pairwise progress."""
+    clip = jnp.concatenate([current[None], frames], axis=0)  # [H+1, h, w, 3]
+    return system.value.trajectory_score(params.value, clip, tokens)
 
 
 def true_rollouts(env, env_state, actions: Float[Array, "C H 7"]):
@@ -208,8 +216,8 @@ def score_candidates(system: SteerSystem, cfg: SteerConfig, params: SteerParams,
         z0 = system.vision.encode(params.vision, obs.images)  # [V, P, Dx]
         per_candidate = imagine_latents(system, params, obs, z0, cands.actions)  # [C, H, V, P, Dx]
         if cfg.reconstruct_current:
-            current = _decode_frame_view(system, params, z0, view)
-        frames_of = jax.vmap(lambda zt: _decode_frame_view(system, params, zt, view))  # [H, ...] -> [H, h, w, 3]
+            current = decode_frame_view(system, params, z0, view)
+        frames_of = jax.vmap(lambda zt: decode_frame_view(system, params, zt, view))  # [H, ...] -> [H, h, w, 3]
     else:
         if env_state is None or system.env is None:
             raise ValueError("scorer 'oracle' rolls candidates out in the true simulator: it needs system.env "
@@ -221,8 +229,7 @@ def score_candidates(system: SteerSystem, cfg: SteerConfig, params: SteerParams,
     def decode_and_score(x):
         """One candidate's scored frames [H, h, w, 3] and its trajectory score."""
         cand_frames = frames_of(x)
-        clip = jnp.concatenate([current[None], cand_frames], axis=0)  # [H+1, h, w, 3], o_hat[t] = o_t
-        return system.value.trajectory_score(params.value, clip, tokens), cand_frames
+        return score_frames(system, params, current, cand_frames, tokens), cand_frames
 
     chunk = c if cfg.score_chunk == 0 else cfg.score_chunk  # see SteerConfig.score_chunk
     scores, frames = jax.lax.map(decode_and_score, per_candidate, batch_size=chunk if chunk > 1 else None)
