@@ -8,6 +8,7 @@ preset, seed, date, command, wall time) and ``<out_dir>/<name>.md`` with the row
 from __future__ import annotations
 
 import datetime as _dt
+import functools
 import json
 import os
 import subprocess
@@ -25,13 +26,23 @@ def _git(*args: str) -> str:
         return ""
 
 
+@functools.lru_cache(maxsize=1)
+def source_version() -> tuple[str, bool]:
+    """(git commit, dirty) of the code this process runs, read once: on the first call, which
+    importers make at import time, so a results file rewritten later in a long run still names
+    the commit it started from even if the checkout moved on meanwhile. ``DREAMSTEER_COMMIT`` /
+    ``DREAMSTEER_DIRTY`` override it (GPU jobs run from an exported snapshot without ``.git``)."""
+    commit = os.environ.get("DREAMSTEER_COMMIT") or _git("rev-parse", "HEAD") or "unknown"
+    dirty = os.environ.get("DREAMSTEER_DIRTY")
+    dirty = (dirty == "1") if dirty is not None else bool(_git("status", "--porcelain", "--untracked-files=no"))
+    return commit, dirty
+
+
 def run_meta(name: str, preset: str, seed: int, wall_s: float | None = None, **extra) -> dict:
     """The ``meta`` block of a results file, read off the running process."""
     import jax
 
-    commit = os.environ.get("DREAMSTEER_COMMIT") or _git("rev-parse", "HEAD") or "unknown"
-    dirty = os.environ.get("DREAMSTEER_DIRTY")
-    dirty = (dirty == "1") if dirty is not None else bool(_git("status", "--porcelain", "--untracked-files=no"))
+    commit, dirty = source_version()
     dev = jax.devices()[0]
     versions = {}
     for pkg in ("jax", "jaxlib", "flax", "optax", "orbax-checkpoint", "chex", "mujoco", "mujoco-mjx", "numpy"):
@@ -101,3 +112,6 @@ def print_rate_table(title: str, result: Mapping[str, Any]) -> None:
     rows.append({"object": "ALL", **result["overall"]})
     print(f"\n{title}\n")
     print(markdown_table(rows, ["object", "trials", "successes", "rate", "ci95"]))
+
+
+source_version()  # pin the commit at import (see its docstring)
