@@ -8,6 +8,10 @@ Data (all generated here with MJX; nothing is downloaded):
   world data    expert + noisy_expert + play + primitives on `world_train` (broad procedural
                 objects, never the held-out ones) plus the policy data
 The policy trains on the policy data only; tokenizer, value and world model on the world data.
+
+Rebuilding part of a bundle: ``--components policy --base dreamsteer_jax/checkpoints/sim`` trains
+only the policy (generating only the data it needs, with the whole budget) and takes the other
+components from the base bundle.
 Writes `<results>/bundle_training.json` (+ .md) with data sizes, losses, PSNR and timings.
 """
 
@@ -43,6 +47,8 @@ class Args:
     budget_s: float | None = None
     reserve_s: float = 25.0
     compact: bool = True  # store bundle parameters in bfloat16
+    components: tuple[str, ...] = ("tokenizer", "policy", "value", "world-model")  # the ones trained here
+    base: str | None = None  # bundle the components not trained here are copied from
 
 
 # Shares of the training time when a budget is set (about what each took on one H100).
@@ -56,12 +62,19 @@ def main(args: Args) -> None:
     from dreamsteer_jax.train.entry import finalize_bundle, train_component
 
     t_start = time.time()
-    timings, rows = {}, []
+    unknown = set(args.components) - set(TRAIN_SHARE)
+    if unknown or not args.components:
+        raise ValueError(f"--components: expected a non-empty subset of {sorted(TRAIN_SHARE)}, got {args.components}")
+    if set(args.components) != set(TRAIN_SHARE) and args.base is None:
+        raise ValueError("--base: needed when --components does not train all four (the rest comes from it)")
+    rows = []
     data = Path(args.data)
     world_kinds = ("expert", "noisy_expert", "play", "primitives")
     specs = [(("noisy_expert",), "policy_train", args.policy_episodes, "policy"),
              (world_kinds, "world_train", args.world_episodes * len(world_kinds), "world")]
-    dirs = {}
+    if set(args.components) <= {"policy"}:
+        specs = specs[:1]  # the policy trains on its own data only
+    dirs = {"world": []}
     for i, (kind, task, n, role) in enumerate(specs):
         t0 = time.time()
         d = data / f"{role}_{task}"
@@ -78,7 +91,10 @@ def main(args: Args) -> None:
     out = args.out
     steps = {"tokenizer": args.tokenizer_steps, "policy": args.policy_steps, "value": args.value_steps,
              "world-model": args.world_model_steps}
-    order = (("tokenizer", world), ("policy", dirs["policy"]), ("value", world), ("world-model", world))
+    order = tuple((c, ds) for c, ds in (("tokenizer", world), ("policy", dirs["policy"]), ("value", world),
+                                         ("world-model", world)) if c in args.components)
+    if "tokenizer" not in args.components and {"value", "world-model"} & set(args.components):
+        _copy_components(args.base, out, args.preset, ["tokenizer"])  # they train on its latents
     for i, (component, ds) in enumerate(order):
         t0 = time.time()
         limit = None
@@ -94,7 +110,14 @@ def main(args: Args) -> None:
                      **({"psnr_train": last["psnr"]} if "psnr" in last else {})})
         print(rows[-1], flush=True)
     shutil.rmtree(Path(out) / "runs", ignore_errors=True)  # resumable run state; the bundle keeps parameters
-    finalize_bundle(out, args.preset, extra={"data": {r: [Path(p).name for p in ps] for r, ps in dirs.items()}})
+    from dreamsteer_jax.bundle import COMPONENTS
+
+    copied = [c for c in COMPONENTS if not (Path(out) / c).is_dir()]
+    if copied:
+        _copy_components(args.base, out, args.preset, copied)
+    finalize_bundle(out, args.preset, extra={"data": {r: [Path(p).name for p in ps] for r, ps in dirs.items()},
+                                             "trained": list(args.components),
+                                             **({"copied_from_base": copied} if copied else {})})
     if args.compact:
         compact_bundle(out, args.preset)
     check = _first_check(out, args.preset, args.check_trials, args.seed) if args.check_trials else []
@@ -106,6 +129,20 @@ def main(args: Args) -> None:
     meta = run_meta("bundle_training", args.preset, args.seed, wall_s=time.time() - t_start,
                     config=dataclasses.asdict(args))
     write_results("bundle_training", rows, summary, meta, args.results)
+
+
+def _copy_components(base: str, out: str, preset: str, components: list[str]) -> None:
+    """Writes ``components`` of the bundle at ``base`` into ``out`` as float32 parameters (the
+    build's own format, compacted with the rest at the end)."""
+    from dreamsteer_jax.bundle import load_component, read_manifest
+    from dreamsteer_jax.configs import get_config
+    from dreamsteer_jax.train import checkpoint
+
+    cfg = get_config(preset)
+    stored = read_manifest(base, cfg).get("param_dtype", "float32")
+    for c in components:
+        if not (Path(out) / c).is_dir():
+            checkpoint.save_model(load_component(base, cfg, c, stored), str(Path(out) / c))
 
 
 def _episode_success_rate(path: str) -> float:
