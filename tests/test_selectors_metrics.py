@@ -15,7 +15,8 @@ _random = jax.jit(jax.vmap(get_selector("random"), in_axes=(None, None, 0)))
 
 
 @settings(max_examples=25, deadline=None)
-@given(st.lists(st.floats(-10, 10), min_size=2, max_size=13), st.data())
+# float32 scores, no subnormals: XLA on CPU flushes them to zero, so 1e-45 and 0.0 tie inside jit (hypothesis found it)
+@given(st.lists(st.floats(-10, 10, width=32, allow_subnormal=False), min_size=2, max_size=13), st.data())
 def test_argmax_picks_highest_valid(scores, data):
     valid = np.array(data.draw(st.lists(st.booleans(), min_size=len(scores), max_size=len(scores))))
     valid[data.draw(st.integers(0, len(scores) - 1))] = True
