@@ -59,7 +59,7 @@ def main(args: Args) -> None:
     from dreamsteer_jax.bundle import compact_bundle
     from dreamsteer_jax.data.generate import generate_dataset
     from dreamsteer_jax.eval.report import run_meta, write_results
-    from dreamsteer_jax.train.entry import finalize_bundle, train_component
+    from dreamsteer_jax.train.entry import COMPONENT_DIRS, finalize_bundle, train_component
 
     t_start = time.time()
     unknown = set(args.components) - set(TRAIN_SHARE)
@@ -74,7 +74,7 @@ def main(args: Args) -> None:
              (world_kinds, "world_train", args.world_episodes * len(world_kinds), "world")]
     if set(args.components) <= {"policy"}:
         specs = specs[:1]  # the policy trains on its own data only
-    dirs = {"world": []}
+    dirs = {}
     for i, (kind, task, n, role) in enumerate(specs):
         t0 = time.time()
         d = data / f"{role}_{task}"
@@ -87,14 +87,16 @@ def main(args: Args) -> None:
         rows.append({"stage": f"generate {'+'.join(kind)}/{task}", "episodes": m["episodes"], "success_rate": succ,
                      "wall_s": time.time() - t0})
         print(rows[-1], flush=True)
-    world = dirs["world"] + dirs["policy"]
+    world = dirs.get("world", []) + dirs["policy"]
     out = args.out
+    # components not trained here come from the base bundle, before training: value and world
+    # model train on the (possibly copied) tokenizer's latents
+    copied = [COMPONENT_DIRS[c] for c in TRAIN_SHARE if c not in args.components]
+    _copy_components(args.base, out, args.preset, copied)
     steps = {"tokenizer": args.tokenizer_steps, "policy": args.policy_steps, "value": args.value_steps,
              "world-model": args.world_model_steps}
     order = tuple((c, ds) for c, ds in (("tokenizer", world), ("policy", dirs["policy"]), ("value", world),
                                          ("world-model", world)) if c in args.components)
-    if "tokenizer" not in args.components and {"value", "world-model"} & set(args.components):
-        _copy_components(args.base, out, args.preset, ["tokenizer"])  # they train on its latents
     for i, (component, ds) in enumerate(order):
         t0 = time.time()
         limit = None
@@ -110,11 +112,6 @@ def main(args: Args) -> None:
                      **({"psnr_train": last["psnr"]} if "psnr" in last else {})})
         print(rows[-1], flush=True)
     shutil.rmtree(Path(out) / "runs", ignore_errors=True)  # resumable run state; the bundle keeps parameters
-    from dreamsteer_jax.bundle import COMPONENTS
-
-    copied = [c for c in COMPONENTS if not (Path(out) / c).is_dir()]
-    if copied:
-        _copy_components(args.base, out, args.preset, copied)
     finalize_bundle(out, args.preset, extra={"data": {r: [Path(p).name for p in ps] for r, ps in dirs.items()},
                                              "trained": list(args.components),
                                              **({"copied_from_base": copied} if copied else {})})
@@ -133,16 +130,17 @@ def main(args: Args) -> None:
 
 def _copy_components(base: str, out: str, preset: str, components: list[str]) -> None:
     """Writes ``components`` of the bundle at ``base`` into ``out`` as float32 parameters (the
-    build's own format, compacted with the rest at the end)."""
+    build's own format, compacted with the rest at the end), replacing any left at ``out``."""
     from dreamsteer_jax.bundle import load_component, read_manifest
     from dreamsteer_jax.configs import get_config
     from dreamsteer_jax.train import checkpoint
 
+    if not components:
+        return
     cfg = get_config(preset)
     stored = read_manifest(base, cfg).get("param_dtype", "float32")
     for c in components:
-        if not (Path(out) / c).is_dir():
-            checkpoint.save_model(load_component(base, cfg, c, stored), str(Path(out) / c))
+        checkpoint.save_model(load_component(base, cfg, c, stored), str(Path(out) / c))
 
 
 def _episode_success_rate(path: str) -> float:
