@@ -40,6 +40,7 @@ class Args:
     policy_steps: int | None = None
     value_steps: int | None = None
     world_model_steps: int | None = None
+    policy_batch_size: int | None = None  # None: the preset's batch size
     check_trials: int = 64  # per method, heldout_ood, for the first policy vs full comparison; 0 skips it
     # Wall budget (s) of the whole build: after data generation, what is left (minus
     # ``reserve_s`` for bundling) is shared among the components by ``TRAIN_SHARE``; a component
@@ -103,8 +104,9 @@ def main(args: Args) -> None:
         if args.budget_s is not None:
             left = args.budget_s - args.reserve_s - (t0 - t_start)
             limit = max(left, 10.0) * TRAIN_SHARE[component] / sum(TRAIN_SHARE[c] for c, _ in order[i:])
-        history = train_component(component, args.preset, ds, out, steps=steps[component], seed=args.seed,
-                                  time_limit_s=limit)
+        batch = args.policy_batch_size if component == "policy" else None
+        history = train_component(component, args.preset, ds, out, steps=steps[component], batch_size=batch,
+                                  seed=args.seed, time_limit_s=limit)
         last = history[-1] if history else {}
         rows.append({"stage": f"train {component}", "steps": last.get("step"), "time_limit_s": limit,
                      "loss": last.get("loss"),

@@ -8,11 +8,14 @@ distribution), takes ``windows`` demo chunks as ``train.policy_train.policy_exam
 samples K chunks from the policy at each chunk's start observation and compares:
 
   endpoint_error_m   |FK(sample[-1]) - FK(demo[-1])| (end-effector position after H steps)
+  mean_endpoint_error_m  the same for the mean of the K sampled end points (bias without spread)
   demo_travel_m      |FK(demo[-1]) - FK(demo[0])|: how far the demo moves; an error close to it
                      means the samples carry little of the demonstrated motion
   joint_error_rad    mean |sample - demo| over the H target rows and 7 joints
   demo_joint_motion_rad  mean |demo[t] - demo[0]| over the same rows
   gripper_error      mean |sample - demo| of the gripper command (in [0, 1])
+``--data DIR`` evaluates on an existing dataset instead (e.g. the policy's training data: small
+error there but large on fresh episodes = overfitting; large on both = underfitting).
 Writes results/policy_fit.json (+ .md).
 """
 
@@ -35,6 +38,9 @@ class Args:
     num_samples: int = 5
     seed: int = 123
     results: str = "results"
+    # An existing dataset folder (e.g. the policy's own training data) instead of fresh episodes:
+    # a small error there and a large one on fresh episodes means overfitting, large on both underfitting.
+    data: str | None = None
 
 
 def main(args: Args) -> None:
@@ -53,10 +59,13 @@ def main(args: Args) -> None:
     t0 = time.time()
     cfg, system, params = load_bundle(args.checkpoints, args.preset)
     h = cfg.policy.horizon
-    with tempfile.TemporaryDirectory() as data:
-        generate_dataset("noisy_expert", args.task, args.episodes, data, preset=args.preset, seed=args.seed,
-                         batch=args.episodes)
-        raw = WindowLoader([data], window=h + 1, batch_size=args.windows, seed=args.seed).batch(0)
+    if args.data is not None:
+        raw = WindowLoader([args.data], window=h + 1, batch_size=args.windows, seed=args.seed).batch(0)
+    else:
+        with tempfile.TemporaryDirectory() as data:
+            generate_dataset("noisy_expert", args.task, args.episodes, data, preset=args.preset, seed=args.seed,
+                             batch=args.episodes)
+            raw = WindowLoader([data], window=h + 1, batch_size=args.windows, seed=args.seed).batch(0)
     ex = pt.policy_examples(raw, text_lib.Tokenizer.from_config(cfg.policy.text), h)
     keep = ex["weight"] > 0
     obs = pt.observation_of({k: jnp.asarray(v) for k, v in ex.items()})
@@ -69,6 +78,8 @@ def main(args: Args) -> None:
     end_demo, start_demo = np.asarray(ee(jnp.asarray(demo[:, -1, :7]))), np.asarray(ee(jnp.asarray(demo[:, 0, :7])))
     figures = {
         "endpoint_error_m": float(np.linalg.norm(end_sample - end_demo[:, None], axis=-1).mean()),
+        # the error of the K samples' mean end point: bias alone, without the samples' spread
+        "mean_endpoint_error_m": float(np.linalg.norm(end_sample.mean(1) - end_demo, axis=-1).mean()),
         "demo_travel_m": float(np.linalg.norm(end_demo - start_demo, axis=-1).mean()),
         "joint_error_rad": float(np.abs(chunks[:, :, 1:, :7] - demo[:, None, 1:, :7]).mean()),
         "demo_joint_motion_rad": float(np.abs(demo[:, 1:, :7] - demo[:, :1, :7]).mean()),
