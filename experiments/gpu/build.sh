@@ -1,5 +1,5 @@
 # One GPU job, in stages: the sim bundle (data -> models -> bundle), the imagination probes, the
-# base policy report, the steering tables and the speed benchmarks. Each stage has its own time
+# base policy's open-loop fit and closed-loop report, the steering tables and the speed benchmarks. Each stage has its own time
 # limit and results are re-packed after each stage, so a stage that runs out of time costs only
 # itself. Pick stages with STAGES (default: all, in this order):
 #
@@ -14,7 +14,7 @@
 set -o pipefail
 . experiments/gpu/setup.sh || exit 1
 R=/tmp/results; mkdir -p $R
-STAGES=${STAGES:-"build probe policy ood instruction proposal latency bench sim"}
+STAGES=${STAGES:-"build probe fit policy ood instruction proposal latency bench sim"}
 BUNDLE=${BUNDLE:-/tmp/sim_bundle}
 pack() { tar -C /tmp -cf "$OUT/results.tar" results; }
 stage() { local limit=$1; shift; echo "== $(date +%T) $*" | tee -a "$OUT/log.txt"
@@ -29,6 +29,7 @@ fi
 TABLES="python3 experiments/steering_tables.py --checkpoints $BUNDLE --results $R --batch ${TABLE_BATCH:-256}"
 has probe && stage ${T_PROBE:-90} python3 experiments/imagination_quality.py --checkpoints $BUNDLE \
   --states ${PROBE_STATES:-256} --results $R
+has fit && stage ${T_FIT:-60} python3 experiments/policy_fit.py --checkpoints $BUNDLE --results $R
 has policy && stage ${T_POLICY:-120} python3 experiments/policy_quality.py --checkpoints $BUNDLE \
   --trials ${POLICY_TRIALS:-200} --results $R
 has ood && stage ${T_OOD:-300} $TABLES --tables ood_objects --trials ${TRIALS:-100} --oracle-trials ${ORACLE_TRIALS:-50}
