@@ -85,7 +85,9 @@ _TRAIN = {
     "sim": TrainSchedule(  # sized to train all four on one H100 inside one 10-minute job
         tokenizer=_tc(steps=2000, batch_size=64, lr=1e-3, warmup_steps=100, log_every=50, ckpt_every=1000),
         world_model=_tc(steps=2500, batch_size=32, lr=3e-4, warmup_steps=200, log_every=50, ckpt_every=500, bf16=True),
-        policy=_tc(steps=4000, batch_size=64, lr=3e-4, warmup_steps=200, log_every=50, ckpt_every=1000),
+        # EMA of the weights, as diffusion/flow policies are usually trained
+        policy=_tc(steps=4000, batch_size=64, lr=3e-4, warmup_steps=200, log_every=50, ckpt_every=1000,
+                   ema_decay=0.999),
         value=_tc(steps=2500, batch_size=64, lr=3e-4, warmup_steps=100, log_every=50, ckpt_every=1000),
         wm_loss=wm_losses.WMLossConfig(h_rollout=4, tf_only_steps=800, ramp_steps=800, max_open_loop_fraction=0.5),
         wm_window=8,

@@ -257,3 +257,43 @@ def test_restored_state_is_uncommitted_like_a_fresh_one(tmp_path):
     f(state)
     f(restored)
     assert f._cache_size() == 1
+
+
+def test_ema_tracks_params_and_resumes(tmp_path):
+    """With ema_decay the returned parameters are the EMA of the raw trajectory (checked against
+    a host-side EMA of every step's raw parameters), and a crashed run resumes it exactly."""
+    from dreamsteer_jax.train.trainer import ema_decay_at
+
+    cfg = dataclasses.replace(CFG, steps=12, ckpt_every=4, ema_decay=0.9)
+    raw_final, _ = fit(Tiny(nnx.Rngs(0)), {"mse": mse}, lambda s: "mse", get_batch,
+                       dataclasses.replace(cfg, ema_decay=0.0), None, progress=False)
+    seen = []  # the parameters each update starts from, recorded from inside the loss
+
+    def recording(model, batch, rng):
+        jax.debug.callback(lambda p: seen.append(jax.tree.map(np.asarray, p)),
+                           nnx.to_pure_dict(nnx.state(model, nnx.Param)))
+        return mse(model, batch, rng)
+
+    ema_model, _ = fit(Tiny(nnx.Rngs(0)), {"mse": recording}, lambda s: "mse", get_batch, cfg, None, progress=False)
+    jax.effects_barrier()
+    assert len(seen) == cfg.steps
+    ema = seen[0]
+    for i, p in enumerate(seen[1:] + [params_of(raw_final)]):  # raw parameters after update i
+        d = float(ema_decay_at(i, cfg.ema_decay))
+        ema = jax.tree.map(lambda e, x: d * e + (1 - d) * x, ema, p)
+    close = lambda a, b: np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-6)  # noqa: E731
+    jax.tree.map(close, params_of(ema_model), ema)
+    assert not all(jax.tree.leaves(jax.tree.map(np.allclose, params_of(ema_model), params_of(raw_final))))
+
+    def crashing(step):
+        if step == 6:
+            raise Crash
+        return get_batch(step)
+
+    with pytest.raises(Crash):
+        fit(Tiny(nnx.Rngs(0)), {"mse": mse}, lambda s: "mse", crashing, cfg, str(tmp_path), progress=False)
+    resumed, hist = fit(Tiny(nnx.Rngs(5)), {"mse": mse}, lambda s: "mse", get_batch, cfg, str(tmp_path), progress=False)
+    assert hist[0]["step"] > 4
+    jax.tree.map(close, params_of(resumed), ema)
+    with pytest.raises(ValueError, match="ema_decay"):
+        dataclasses.replace(CFG, ema_decay=1.0)

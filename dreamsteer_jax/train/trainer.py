@@ -80,6 +80,10 @@ class TrainConfig:
     # a later call with the same out_dir resumes from the saved step). None: no limit.
     time_limit_s: float | None = None
     nonfinite: str = "off"  # NaN/inf updates: "off" (apply, count), "skip" (drop, count), "raise"
+    # Exponential moving average of the parameters (0: off). When on, ``fit`` returns the EMA
+    # parameters; the decay warms up as min(ema_decay, (1 + step) / (10 + step)), so short runs
+    # are not dominated by their first steps.
+    ema_decay: float = 0.0
 
     def __post_init__(self):
         for name in ("steps", "batch_size", "log_every", "ckpt_every", "keep_checkpoints", "warmup_steps", "seed"):
@@ -100,6 +104,8 @@ class TrainConfig:
                 raise ValueError(f"TrainConfig.{name}: expected > 0, got {getattr(self, name)}")
         if self.time_limit_s is not None and not self.time_limit_s > 0:
             raise ValueError(f"TrainConfig.time_limit_s: expected > 0 or None, got {self.time_limit_s}")
+        if isinstance(self.ema_decay, bool) or not 0.0 <= self.ema_decay < 1.0:
+            raise ValueError(f"TrainConfig.ema_decay: expected a float in [0, 1), got {self.ema_decay!r}")
         if self.weight_decay < 0 or self.warmup_steps < 0:
             raise ValueError(
                 "TrainConfig.weight_decay / warmup_steps: expected >= 0, got "
@@ -148,6 +154,13 @@ class TrainState:
     params: nnx.State  # trainable nnx.Param variables (float32)
     opt_state: optax.OptState
     rest: nnx.State  # non-trainable module state (rng counters, statistics, ...)
+    ema: nnx.State | None = None  # EMA of ``params`` (TrainConfig.ema_decay > 0), else None
+
+
+def ema_decay_at(step: jax.Array, decay: float) -> jax.Array:
+    """The EMA decay used for update number ``step`` (0-based): min(decay, (1 + step) / (10 + step))."""
+    s = jnp.asarray(step, jnp.float32)
+    return jnp.minimum(decay, (1.0 + s) / (10.0 + s))
 
 
 def init_health(num_objectives: int, nonfinite_steps: int = 0) -> dict[str, jax.Array]:
@@ -166,7 +179,8 @@ def _cast_floats(tree, dtype):
     )
 
 
-def _make_update(graphdef, loss_fn: LossFn, tx, lr_schedule, bf16: bool, index: int = 0, nonfinite: str = "off"):
+def _make_update(graphdef, loss_fn: LossFn, tx, lr_schedule, bf16: bool, index: int = 0, nonfinite: str = "off",
+                 ema_decay: float = 0.0):
     """The pure update for objective number ``index``:
     (state, health, batch, rng) -> (state, health, metrics)."""
 
@@ -204,7 +218,11 @@ def _make_update(graphdef, loss_fn: LossFn, tx, lr_schedule, bf16: bool, index: 
         }
         out.update(loss_spike=spike, nonfinite=(~finite).astype(jnp.float32),
                    nonfinite_total=nf_total.astype(jnp.float32))
-        new_state = TrainState(step=state.step + 1, params=params, opt_state=opt_state, rest=rest)
+        ema_params = state.ema
+        if ema_decay > 0:
+            d = ema_decay_at(state.step, ema_decay)
+            ema_params = jax.tree.map(lambda e, p: d * e + (1.0 - d) * p, state.ema, params)
+        new_state = TrainState(step=state.step + 1, params=params, opt_state=opt_state, rest=rest, ema=ema_params)
         return new_state, health, out
 
     return update
@@ -327,7 +345,8 @@ def fit(
       mesh: optional mesh with a ``"data"`` axis; batch rows must divide by its size.
       progress: show a tqdm bar with the loss and steps/s.
 
-    The returned model is a new module (the input module is left at its initial parameters
+    The returned model (with the EMA parameters when ``cfg.ema_decay > 0``) is a new module (the
+    input module is left at its initial parameters
     unless the run resumed from a checkpoint, in which case neither is touched).
     """
     _check_losses(losses)
@@ -341,7 +360,8 @@ def fit(
     tx = make_optimizer(cfg)
     lr_schedule = make_lr_schedule(cfg)
     names = sorted(losses)
-    state = TrainState(step=jnp.zeros((), jnp.int32), params=params, opt_state=tx.init(params), rest=rest)
+    state = TrainState(step=jnp.zeros((), jnp.int32), params=params, opt_state=tx.init(params), rest=rest,
+                       ema=jax.tree.map(jnp.copy, params) if cfg.ema_decay > 0 else None)
     state_sharding = None
     if mesh is not None:
         state_sharding = jax.tree.map(lambda _: shd.replicated(mesh), state)
@@ -365,7 +385,7 @@ def fit(
 
     updates = {
         name: jax.jit(
-            _make_update(graphdef, fn, tx, lr_schedule, cfg.bf16, names.index(name), cfg.nonfinite),
+            _make_update(graphdef, fn, tx, lr_schedule, cfg.bf16, names.index(name), cfg.nonfinite, cfg.ema_decay),
             donate_argnums=(0, 1),
             out_shardings=None if mesh is None else (state_sharding, shd.replicated(mesh), shd.replicated(mesh)),
         )
@@ -424,7 +444,7 @@ def fit(
         if manager is not None:
             manager.wait_until_finished()
             manager.close()
-    return nnx.merge(graphdef, state.params, state.rest), history
+    return nnx.merge(graphdef, state.ema if cfg.ema_decay > 0 else state.params, state.rest), history
 
 
 def count_params(model: nnx.Module) -> int:
@@ -449,6 +469,7 @@ __all__ = [
     "TrainState",
     "abstract_param_count",
     "count_params",
+    "ema_decay_at",
     "fit",
     "init_health",
     "make_lr_schedule",
