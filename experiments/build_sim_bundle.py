@@ -18,6 +18,7 @@ Writes `<results>/bundle_training.json` (+ .md) with data sizes, losses, PSNR an
 from __future__ import annotations
 
 import dataclasses
+import json
 import os
 import shutil
 import time
@@ -57,6 +58,8 @@ TRAIN_SHARE = {"tokenizer": 0.08, "policy": 0.32, "value": 0.2, "world-model": 0
 
 
 def main(args: Args) -> None:
+    import jax
+
     from dreamsteer_jax.bundle import compact_bundle
     from dreamsteer_jax.data.generate import generate_dataset
     from dreamsteer_jax.eval.report import run_meta, write_results
@@ -114,9 +117,12 @@ def main(args: Args) -> None:
                      **({"psnr_train": last["psnr"]} if "psnr" in last else {})})
         print(rows[-1], flush=True)
     shutil.rmtree(Path(out) / "runs", ignore_errors=True)  # resumable run state; the bundle keeps parameters
+    trained_steps = {r["stage"].removeprefix("train "): r["steps"] for r in rows if r["stage"].startswith("train ")}
     finalize_bundle(out, args.preset, extra={"data": {r: [Path(p).name for p in ps] for r, ps in dirs.items()},
                                              "trained": list(args.components),
-                                             **({"copied_from_base": copied} if copied else {})})
+                                             "trained_on": jax.devices()[0].device_kind,
+                                             "steps": trained_steps,
+                                             **(_base_provenance(args.base, copied) if copied else {})})
     if args.compact:
         compact_bundle(out, args.preset)
     check = _first_check(out, args.preset, args.check_trials, args.seed) if args.check_trials else []
@@ -128,6 +134,14 @@ def main(args: Args) -> None:
     meta = run_meta("bundle_training", args.preset, args.seed, wall_s=time.time() - t_start,
                     config=dataclasses.asdict(args))
     write_results("bundle_training", rows, summary, meta, args.results)
+
+
+def _base_provenance(base: str, copied: list[str]) -> dict:
+    """What the manifest says about the components copied from ``base``: their names and the base
+    manifest's own record of how it was trained (without its config)."""
+    base_manifest = json.loads((Path(base) / "bundle.json").read_text())
+    return {"copied_from_base": copied,
+            "base": {k: v for k, v in base_manifest.items() if k not in ("config", "format_version", "components")}}
 
 
 def _copy_components(base: str, out: str, preset: str, components: list[str]) -> None:
