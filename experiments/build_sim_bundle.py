@@ -45,7 +45,9 @@ class Args:
     check_trials: int = 64  # per method, heldout_ood, for the first policy vs full comparison; 0 skips it
     # Wall budget (s) of the whole build: after data generation, what is left (minus
     # ``reserve_s`` for bundling) is shared among the components by ``TRAIN_SHARE``; a component
-    # that reaches its share stops early and saves (TrainConfig.time_limit_s). None: no limit.
+    # whose steps do not fit its share ends its schedule (annealed) at the step count that fits,
+    # measured after a few steps, and stops at its share in any case (TrainConfig.time_limit_s).
+    # None: no limit.
     budget_s: float | None = None
     reserve_s: float = 25.0
     compact: bool = True  # store bundle parameters in bfloat16

@@ -297,3 +297,30 @@ def test_ema_tracks_params_and_resumes(tmp_path):
     jax.tree.map(close, params_of(resumed), ema)
     with pytest.raises(ValueError, match="ema_decay"):
         dataclasses.replace(CFG, ema_decay=1.0)
+
+
+def test_steps_that_fit():
+    from dreamsteer_jax.train.trainer import steps_that_fit
+
+    assert steps_that_fit(done=10, steps=100, rate=10.0, seconds_left=100.0) == 100  # reaches the end
+    assert steps_that_fit(done=10, steps=100, rate=10.0, seconds_left=5.0) == 10 + 45  # 0.9 of 50 steps
+    assert steps_that_fit(done=10, steps=100, rate=10.0, seconds_left=-1.0) == 11  # out of time: one more
+
+
+def test_time_limit_fits_the_schedule():
+    """A run whose rate cannot reach cfg.steps in its time limit ends its cosine decay early (low lr
+    at the end), where the same run without fitting stops near the peak lr."""
+    import time as time_lib
+
+    def slow_batch(step):
+        time_lib.sleep(0.04)
+        return get_batch(step)
+
+    cfg = TrainConfig(steps=1000, batch_size=8, lr=1e-2, warmup_steps=5, log_every=1, ckpt_every=1000,
+                      time_limit_s=4.0)
+    _, fitted = fit(Tiny(nnx.Rngs(0)), {"mse": mse}, lambda s: "mse", slow_batch, cfg, None, progress=False)
+    _, plain = fit(Tiny(nnx.Rngs(0)), {"mse": mse}, lambda s: "mse", slow_batch,
+                   dataclasses.replace(cfg, fit_schedule_to_time_limit=False), None, progress=False)
+    assert fitted[-1]["step"] < cfg.steps and plain[-1]["step"] < cfg.steps
+    assert fitted[-1]["lr"] < 0.5 * cfg.lr
+    assert plain[-1]["lr"] > 0.9 * cfg.lr

@@ -76,9 +76,13 @@ class TrainConfig:
     keep_checkpoints: int = 3
     seed: int = 0
     # Wall-clock budget of one fit call (s): past it, training stops after the current step and
-    # saves, so a job with a hard time limit keeps what it trained (the lr schedule is not rescaled;
-    # a later call with the same out_dir resumes from the saved step). None: no limit.
+    # saves, so a job with a hard time limit keeps what it trained (a later call with the same
+    # out_dir resumes from the saved step). None: no limit.
     time_limit_s: float | None = None
+    # With a time limit: after a few timed steps, if the measured rate cannot reach ``steps`` in
+    # time, end the run (and the cosine decay) at the step count that fits, so a cut run still
+    # finishes annealed instead of stopping at a high lr (costs one recompile per objective).
+    fit_schedule_to_time_limit: bool = True
     nonfinite: str = "off"  # NaN/inf updates: "off" (apply, count), "skip" (drop, count), "raise"
     # Exponential moving average of the parameters (0: off). When on, ``fit`` returns the EMA
     # parameters; the decay warms up as min(ema_decay, (1 + step) / (10 + step)), so short runs
@@ -120,15 +124,16 @@ PRESETS: dict[str, TrainConfig] = {
 }
 
 
-def make_lr_schedule(cfg: TrainConfig) -> optax.Schedule:
+def make_lr_schedule(cfg: TrainConfig, total_steps: int | None = None) -> optax.Schedule:
     """Linear warmup from 0 to ``cfg.lr`` over ``warmup_steps``, then cosine decay to
-    ``END_LR_FRACTION * lr`` at ``cfg.steps``."""
-    warmup = min(cfg.warmup_steps, cfg.steps - 1)
+    ``END_LR_FRACTION * lr`` at ``total_steps`` (default ``cfg.steps``)."""
+    total = cfg.steps if total_steps is None else total_steps
+    warmup = min(cfg.warmup_steps, total - 1)
     return optax.warmup_cosine_decay_schedule(
         init_value=0.0,
         peak_value=cfg.lr,
         warmup_steps=warmup,
-        decay_steps=max(cfg.steps, warmup + 1),
+        decay_steps=max(total, warmup + 1),
         end_value=cfg.lr * END_LR_FRACTION,
     )
 
@@ -138,12 +143,21 @@ def _decay_mask(params):
     return jax.tree.map(lambda p: jnp.ndim(p) >= 2, params)
 
 
-def make_optimizer(cfg: TrainConfig) -> optax.GradientTransformation:
-    """Global-norm clipping followed by AdamW with the warmup-cosine schedule."""
+def make_optimizer(cfg: TrainConfig, total_steps: int | None = None) -> optax.GradientTransformation:
+    """Global-norm clipping followed by AdamW with the warmup-cosine schedule (ending at
+    ``total_steps``, default ``cfg.steps``). The optimizer state's structure does not depend on
+    ``total_steps``, so a state can move to an optimizer with another schedule."""
     return optax.chain(
         optax.clip_by_global_norm(cfg.grad_clip),
-        optax.adamw(make_lr_schedule(cfg), weight_decay=cfg.weight_decay, mask=_decay_mask),
+        optax.adamw(make_lr_schedule(cfg, total_steps), weight_decay=cfg.weight_decay, mask=_decay_mask),
     )
+
+
+def steps_that_fit(done: int, steps: int, rate: float, seconds_left: float, safety: float = 0.9) -> int:
+    """How many steps a time-limited run should end at: ``steps`` if ``rate`` (steps/s) reaches
+    it in ``seconds_left``, else ``done`` plus ``safety`` of what fits (at least ``done + 1``)."""
+    projected = done + int(safety * rate * max(seconds_left, 0.0))
+    return int(min(steps, max(projected, done + 1)))
 
 
 @flax.struct.dataclass
@@ -358,7 +372,6 @@ def fit(
         raise TypeError("schedule and get_batch: expected callables step -> name / step -> batch dict")
     graphdef, params, rest = nnx.split(model, nnx.Param, ...)
     tx = make_optimizer(cfg)
-    lr_schedule = make_lr_schedule(cfg)
     names = sorted(losses)
     state = TrainState(step=jnp.zeros((), jnp.int32), params=params, opt_state=tx.init(params), rest=rest,
                        ema=jax.tree.map(jnp.copy, params) if cfg.ema_decay > 0 else None)
@@ -383,14 +396,22 @@ def fit(
                     f"out_dir {out_dir!r} holds a checkpoint at step {start} beyond cfg.steps={cfg.steps}"
                 )
 
-    updates = {
-        name: jax.jit(
-            _make_update(graphdef, fn, tx, lr_schedule, cfg.bf16, names.index(name), cfg.nonfinite, cfg.ema_decay),
-            donate_argnums=(0, 1),
-            out_shardings=None if mesh is None else (state_sharding, shd.replicated(mesh), shd.replicated(mesh)),
-        )
-        for name, fn in losses.items()
-    }
+    def compiled_updates(total_steps: int) -> dict:
+        tx_t, sched = make_optimizer(cfg, total_steps), make_lr_schedule(cfg, total_steps)
+        return {
+            name: jax.jit(
+                _make_update(graphdef, fn, tx_t, sched, cfg.bf16, names.index(name), cfg.nonfinite, cfg.ema_decay),
+                donate_argnums=(0, 1),
+                out_shardings=None if mesh is None else (state_sharding, shd.replicated(mesh), shd.replicated(mesh)),
+            )
+            for name, fn in losses.items()
+        }
+
+    updates = compiled_updates(cfg.steps)
+    end = cfg.steps  # the step the run (and its schedule) ends at; shrinks to fit a time limit
+    # Timed steps for the rate estimate: from the end of the first (compiling) step.
+    rate_steps = max(5, min(50, (cfg.steps - start) // 20))
+    t_timed = None
     # Multi-device CPU collectives abort with a rendezvous timeout if dispatch runs far ahead.
     sync_each_step = mesh is not None and mesh.size > 1 and mesh.devices.flat[0].platform == "cpu"
     base_key = jax.random.key(cfg.seed)
@@ -401,10 +422,12 @@ def fit(
     history: list[dict] = []
     bar = tqdm(total=cfg.steps, initial=start, disable=not progress, dynamic_ncols=True)
     t_last, n_since = time.perf_counter(), 0
-    deadline = None if cfg.time_limit_s is None else t_last + cfg.time_limit_s
+    t_begin = t_last
+    deadline = None if cfg.time_limit_s is None else t_begin + cfg.time_limit_s
     window: list[dict] = []  # device metric dicts since the last logged row (no host sync per step)
     try:
-        for step in range(start, cfg.steps):
+        step = start
+        while step < end:
             name = schedule(step)
             if name not in updates:
                 raise KeyError(f"schedule({step}) returned {name!r}; expected one of {sorted(updates)}")
@@ -420,8 +443,23 @@ def fit(
             window.append(metrics)
             n_since += 1
             done = step + 1
+            if deadline is not None and cfg.fit_schedule_to_time_limit and end == cfg.steps:
+                if done == start + 1:
+                    metrics["loss"].block_until_ready()
+                    t_timed = time.perf_counter()
+                elif done == start + 1 + rate_steps:
+                    metrics["loss"].block_until_ready()
+                    now = time.perf_counter()
+                    # leave room for recompiling each objective once (about as long as step one took)
+                    fit_end = steps_that_fit(done, cfg.steps, rate_steps / (now - t_timed),
+                                             deadline - now - (t_timed - t_begin) * len(updates))
+                    if fit_end < cfg.steps:
+                        print(f"fit: at {rate_steps / (now - t_timed):.1f} steps/s the time limit allows about "
+                              f"{fit_end} of {cfg.steps} steps; the schedule now ends there", flush=True)
+                        end, updates = fit_end, compiled_updates(fit_end)
+                        bar.total = end
             out_of_time = deadline is not None and time.perf_counter() > deadline
-            if done % cfg.log_every == 0 or done == cfg.steps or out_of_time:
+            if done % cfg.log_every == 0 or done == end or out_of_time:
                 host = {k: float(v) for k, v in jax.device_get(metrics).items()}
                 host.update(_window_stats(window))
                 window = []
@@ -432,12 +470,13 @@ def fit(
                 logger.log(row)
                 bar.set_postfix(loss=f"{row['loss']:.4g}", obj=name, sps=f"{row['steps_per_s']:.2f}")
             bar.update(1)
-            if manager is not None and (done % cfg.ckpt_every == 0 or done == cfg.steps or out_of_time):
+            if manager is not None and (done % cfg.ckpt_every == 0 or done == end or out_of_time):
                 ckpt.save_state(manager, done, state)
             if out_of_time:
-                print(f"fit: time limit {cfg.time_limit_s:.0f} s reached, stopped after step {done} of {cfg.steps}",
+                print(f"fit: time limit {cfg.time_limit_s:.0f} s reached, stopped after step {done} of {end}",
                       flush=True)
                 break
+            step = done
     finally:
         bar.close()
         logger.close()
@@ -474,4 +513,5 @@ __all__ = [
     "init_health",
     "make_lr_schedule",
     "make_optimizer",
+    "steps_that_fit",
 ]
