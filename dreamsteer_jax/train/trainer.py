@@ -82,6 +82,7 @@ class TrainConfig:
     # With a time limit: after a few timed steps, if the measured rate cannot reach ``steps`` in
     # time, end the run (and the cosine decay) at the step count that fits, so a cut run still
     # finishes annealed instead of stopping at a high lr (costs one recompile per objective).
+    # Resuming such a run later continues toward ``steps`` on the full schedule (the lr rises again).
     fit_schedule_to_time_limit: bool = True
     nonfinite: str = "off"  # NaN/inf updates: "off" (apply, count), "skip" (drop, count), "raise"
     # Exponential moving average of the parameters (0: off). When on, ``fit`` returns the EMA
