@@ -316,11 +316,13 @@ def test_time_limit_fits_the_schedule():
         time_lib.sleep(0.04)
         return get_batch(step)
 
-    cfg = TrainConfig(steps=1000, batch_size=8, lr=1e-2, warmup_steps=5, log_every=1, ckpt_every=1000,
+    # 300 steps: the rate is timed over steps 2-16 (under a second), so fitting happens even on a
+    # slow machine whose first compile takes a few seconds
+    cfg = TrainConfig(steps=300, batch_size=8, lr=1e-2, warmup_steps=5, log_every=1, ckpt_every=1000,
                       time_limit_s=4.0)
     _, fitted = fit(Tiny(nnx.Rngs(0)), {"mse": mse}, lambda s: "mse", slow_batch, cfg, None, progress=False)
     _, plain = fit(Tiny(nnx.Rngs(0)), {"mse": mse}, lambda s: "mse", slow_batch,
                    dataclasses.replace(cfg, fit_schedule_to_time_limit=False), None, progress=False)
     assert fitted[-1]["step"] < cfg.steps and plain[-1]["step"] < cfg.steps
-    assert fitted[-1]["lr"] < 0.5 * cfg.lr
-    assert plain[-1]["lr"] > 0.9 * cfg.lr
+    assert fitted[-1]["lr"] < 0.4 * cfg.lr
+    assert plain[-1]["lr"] > 0.6 * cfg.lr
