@@ -18,7 +18,6 @@ Writes `<results>/bundle_training.json` (+ .md) with data sizes, losses, PSNR an
 from __future__ import annotations
 
 import dataclasses
-import json
 import os
 import shutil
 import time
@@ -98,11 +97,12 @@ def main(args: Args) -> None:
     # components not trained here come from the base bundle, before training: value and world
     # model train on the (possibly copied) tokenizer's latents
     copied = [COMPONENT_DIRS[c] for c in TRAIN_SHARE if c not in args.components]
-    _copy_components(args.base, out, args.preset, copied)
+    base_manifest = _copy_components(args.base, out, args.preset, copied)
     steps = {"tokenizer": args.tokenizer_steps, "policy": args.policy_steps, "value": args.value_steps,
              "world-model": args.world_model_steps}
     order = tuple((c, ds) for c, ds in (("tokenizer", world), ("policy", dirs["policy"]), ("value", world),
                                          ("world-model", world)) if c in args.components)
+    trained_steps = {}
     for i, (component, ds) in enumerate(order):
         t0 = time.time()
         limit = None
@@ -113,18 +113,18 @@ def main(args: Args) -> None:
         history = train_component(component, args.preset, ds, out, steps=steps[component], batch_size=batch,
                                   seed=args.seed, time_limit_s=limit)
         last = history[-1] if history else {}
+        trained_steps[component] = last.get("step")
         rows.append({"stage": f"train {component}", "steps": last.get("step"), "time_limit_s": limit,
                      "loss": last.get("loss"),
                      "steps_per_s": last.get("steps_per_s"), "wall_s": time.time() - t0,
                      **({"psnr_train": last["psnr"]} if "psnr" in last else {})})
         print(rows[-1], flush=True)
     shutil.rmtree(Path(out) / "runs", ignore_errors=True)  # resumable run state; the bundle keeps parameters
-    trained_steps = {r["stage"].removeprefix("train "): r["steps"] for r in rows if r["stage"].startswith("train ")}
     finalize_bundle(out, args.preset, extra={"data": {r: [Path(p).name for p in ps] for r, ps in dirs.items()},
                                              "trained": list(args.components),
                                              "trained_on": jax.devices()[0].device_kind,
                                              "steps": trained_steps,
-                                             **(_base_provenance(args.base, copied) if copied else {})})
+                                             **(_base_provenance(base_manifest, copied) if copied else {})})
     if args.compact:
         compact_bundle(out, args.preset)
     check = _first_check(out, args.preset, args.check_trials, args.seed) if args.check_trials else []
@@ -138,27 +138,29 @@ def main(args: Args) -> None:
     write_results("bundle_training", rows, summary, meta, args.results)
 
 
-def _base_provenance(base: str, copied: list[str]) -> dict:
-    """What the manifest says about the components copied from ``base``: their names and the base
-    manifest's own record of how it was trained (without its config)."""
-    base_manifest = json.loads((Path(base) / "bundle.json").read_text())
+def _base_provenance(base_manifest: dict, copied: list[str]) -> dict:
+    """What the manifest says about the components copied from the base bundle: their names and
+    the base manifest's own record of how it was trained (without its config)."""
     return {"copied_from_base": copied,
             "base": {k: v for k, v in base_manifest.items() if k not in ("config", "format_version", "components")}}
 
 
-def _copy_components(base: str, out: str, preset: str, components: list[str]) -> None:
+def _copy_components(base: str | None, out: str, preset: str, components: list[str]) -> dict:
     """Writes ``components`` of the bundle at ``base`` into ``out`` as float32 parameters (the
-    build's own format, compacted with the rest at the end), replacing any left at ``out``."""
+    build's own format, compacted with the rest at the end), replacing any left at ``out``.
+    Returns the base bundle's manifest ({} when nothing is copied)."""
     from dreamsteer_jax.bundle import load_component, read_manifest
     from dreamsteer_jax.configs import get_config
     from dreamsteer_jax.train import checkpoint
 
     if not components:
-        return
+        return {}
     cfg = get_config(preset)
-    stored = read_manifest(base, cfg).get("param_dtype", "float32")
+    manifest = read_manifest(base, cfg)
+    stored = manifest.get("param_dtype", "float32")
     for c in components:
         checkpoint.save_model(load_component(base, cfg, c, stored), str(Path(out) / c))
+    return manifest
 
 
 def _episode_success_rate(path: str) -> float:

@@ -21,6 +21,7 @@ Writes results/policy_fit.json (+ .md).
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import tempfile
 import time
@@ -59,13 +60,11 @@ def main(args: Args) -> None:
     t0 = time.time()
     cfg, system, params = load_bundle(args.checkpoints, args.preset)
     h = cfg.policy.horizon
-    if args.data is not None:
-        raw = WindowLoader([args.data], window=h + 1, batch_size=args.windows, seed=args.seed).batch(0)
-    else:
-        with tempfile.TemporaryDirectory() as data:
+    with contextlib.nullcontext(args.data) if args.data is not None else tempfile.TemporaryDirectory() as data:
+        if args.data is None:
             generate_dataset("noisy_expert", args.task, args.episodes, data, preset=args.preset, seed=args.seed,
                              batch=args.episodes)
-            raw = WindowLoader([data], window=h + 1, batch_size=args.windows, seed=args.seed).batch(0)
+        raw = WindowLoader([data], window=h + 1, batch_size=args.windows, seed=args.seed).batch(0)
     ex = pt.policy_examples(raw, text_lib.Tokenizer.from_config(cfg.policy.text), h)
     keep = ex["weight"] > 0
     obs = pt.observation_of({k: jnp.asarray(v) for k, v in ex.items()})

@@ -451,11 +451,11 @@ def fit(
                 elif done == start + 1 + rate_steps:
                     metrics["loss"].block_until_ready()
                     now = time.perf_counter()
+                    rate = rate_steps / (now - t_timed)
                     # leave room for recompiling each objective once (about as long as step one took)
-                    fit_end = steps_that_fit(done, cfg.steps, rate_steps / (now - t_timed),
-                                             deadline - now - (t_timed - t_begin) * len(updates))
+                    fit_end = steps_that_fit(done, cfg.steps, rate, deadline - now - (t_timed - t_begin) * len(updates))
                     if fit_end < cfg.steps:
-                        print(f"fit: at {rate_steps / (now - t_timed):.1f} steps/s the time limit allows about "
+                        print(f"fit: at {rate:.1f} steps/s the time limit allows about "
                               f"{fit_end} of {cfg.steps} steps; the schedule now ends there", flush=True)
                         end, updates = fit_end, compiled_updates(fit_end)
                         bar.total = end

@@ -1,7 +1,7 @@
 # One GPU job, in stages: the sim bundle (data -> models -> bundle), the imagination probes, the
-# base policy's open-loop fit and closed-loop report, the steering tables and the speed benchmarks. Each stage has its own time
-# limit and results are re-packed after each stage, so a stage that runs out of time costs only
-# itself. Pick stages with STAGES (default: all, in this order):
+# base policy's open-loop fit and closed-loop report, the steering tables and the speed
+# benchmarks. Each stage has its own time limit and results are re-packed after each stage, so a
+# stage that runs out of time costs only itself. Pick stages with STAGES (default: all, in this order):
 #
 #   STAGES="build probe" T_BUILD=440 bash experiments/gpu/build.sh            # carry .whl
 #   STAGES="policy ood" BUNDLE=runs/sim_bundle bash experiments/gpu/build.sh  # carry .whl runs/sim_bundle
