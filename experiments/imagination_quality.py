@@ -94,17 +94,21 @@ def main(args: Args) -> None:
               "what": "trajectory score (true frames) vs true progress gain, all chunks"},
              {"metric": "pairwise_accuracy", "value": pairwise_ranking_accuracy(s_real, gain, groups),
               "n": int(n_states), "what": "ordering of chunks from the same state (pairs with different gains)"}]
-    s_imag = res["score_imagined"].ravel()
-    vrows.append({"metric": "spearman_imagined", "value": spearman(s_imag, gain), "n": int(s_imag.size),
-                  "what": "trajectory score (decoded imagined frames) vs true progress gain"})
-    vrows.append({"metric": "pairwise_accuracy_imagined", "value": pairwise_ranking_accuracy(s_imag, gain, groups),
-                  "n": int(n_states), "what": "as pairwise_accuracy, scoring imagined frames (what steering sees)"})
+    for suffix, frames in (("imagined", "decoded imagined frames: what steering sees"),
+                           ("reconstructed", "true frames through the tokenizer: the decoder's domain without "
+                                             "the world model's errors")):
+        s_k = res[f"score_{suffix}"].ravel()
+        vrows.append({"metric": f"spearman_{suffix}", "value": spearman(s_k, gain), "n": int(s_k.size),
+                      "what": f"trajectory score ({frames}) vs true progress gain"})
+        vrows.append({"metric": f"pairwise_accuracy_{suffix}", "value": pairwise_ranking_accuracy(s_k, gain, groups),
+                      "n": int(n_states), "what": f"as pairwise_accuracy, scoring {frames.split(':')[0]}"})
     vrows += selection_rows(res)
     write_results("value_quality", vrows, {"_".join(filter(None, (r["metric"], r.get("selector")))): r["value"]
                                            for r in vrows}, meta("value_quality"),
                   args.results)
 
     # --- consistency: value on real vs imagined clips of the same chunks (paper: r = 0.66)
+    s_imag = res["score_imagined"].ravel()
     r, ci = pearson(s_real, s_imag)
     crows = [{"metric": "pearson", "value": r, "ci95": list(ci), "n": int(s_real.size)},
              {"metric": "spearman", "value": spearman(s_real, s_imag), "n": int(s_real.size)}]
@@ -123,7 +127,8 @@ def selection_rows(res) -> list[dict]:
     """One-step steering offline: the true progress gain of the candidate each selector picks, per
     probed state, averaged. ``best`` is the ceiling (oracle_all's choice), ``policy`` the first
     policy sample (no steering), ``random`` the mean over candidates; ``argmax_real`` scores true
-    frames (oracle_world's choice) and ``argmax_imagined`` decoded imagination (DreamSteer's)."""
+    frames (oracle_world's choice), ``argmax_reconstructed`` true frames through the tokenizer and
+    ``argmax_imagined`` decoded imagination (DreamSteer's)."""
     import numpy as np
 
     from dreamsteer_jax.steer.candidates import SOURCE_PRIMITIVE
@@ -131,7 +136,8 @@ def selection_rows(res) -> list[dict]:
     gain = res["gain"]  # [S, C]
     rows_idx = np.arange(gain.shape[0])
     picks = {"best": gain.argmax(1), "policy": np.zeros(gain.shape[0], int),
-             "argmax_real": res["score_real"].argmax(1), "argmax_imagined": res["score_imagined"].argmax(1)}
+             "argmax_real": res["score_real"].argmax(1), "argmax_reconstructed": res["score_reconstructed"].argmax(1),
+             "argmax_imagined": res["score_imagined"].argmax(1)}
     out = [{"metric": "selection_gain", "selector": "random", "value": float(gain.mean()), "n": int(gain.shape[0])}]
     for name, idx in picks.items():
         out.append({"metric": "selection_gain", "selector": name, "value": float(gain[rows_idx, idx].mean()),

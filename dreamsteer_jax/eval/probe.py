@@ -9,6 +9,9 @@ true simulator and in the world model, and returns per candidate and step:
   mse_copy_last   [C, H]  the same for the copy-last-frame baseline (z_hat[t] = z_0)
   score_real      [C]     value trajectory score of the true frames (scored view)
   score_imagined  [C]     value trajectory score of the decoded imagined frames
+  score_reconstructed [C] value trajectory score of the true frames passed through the tokenizer
+                          (encode -> decode): true dynamics in the decoder's image domain, which
+                          separates the world model's errors from the decoder's
   gain            [C]     true privileged progress gain over the chunk
   real / imagined [C, H, h, w, 3] frames of the scored view (for videos)
 
@@ -54,6 +57,7 @@ def make_probe(env, system: SteerSystem, cfg: SteerConfig):
             mse_world_model=mse(z_hat), mse_copy_last=mse(jnp.broadcast_to(z0, z_true.shape)),
             score_real=score(obs.images[v], real),
             score_imagined=score(current_imagined, imagined),
+            score_reconstructed=score(current_imagined, decode_view(system, params, z_true, v)),
             gain=progress[:, -1] - env.privileged(state).progress, real=real, imagined=imagined,
             source=cands.source,
         )
