@@ -11,7 +11,8 @@ The policy trains on the policy data only; tokenizer, value and world model on t
 
 Rebuilding part of a bundle: ``--components policy --base dreamsteer_jax/checkpoints/sim`` trains
 only the policy (generating only the data it needs, with the whole budget) and takes the other
-components from the base bundle.
+components from the base bundle. ``--warm-start`` continues the trained components from the base's
+weights (e.g. ``--components world-model --base ... --warm-start`` trains the shipped world model on).
 Writes `<results>/bundle_training.json` (+ .md) with data sizes, losses, PSNR and timings.
 """
 
@@ -52,6 +53,9 @@ class Args:
     compact: bool = True  # store bundle parameters in bfloat16
     components: tuple[str, ...] = ("tokenizer", "policy", "value", "world-model")  # the ones trained here
     base: str | None = None  # bundle the components not trained here are copied from
+    # the components trained here continue from --base's weights (fresh optimizer and schedule;
+    # the world model's curriculum continues at the base's step count) instead of a fresh init
+    warm_start: bool = False
 
 
 # Shares of the training time when a budget is set (about what each took on one H100).
@@ -61,7 +65,8 @@ TRAIN_SHARE = {"tokenizer": 0.08, "policy": 0.32, "value": 0.2, "world-model": 0
 def main(args: Args) -> None:
     import jax
 
-    from dreamsteer_jax.bundle import compact_bundle
+    from dreamsteer_jax.bundle import compact_bundle, read_manifest
+    from dreamsteer_jax.configs import get_config
     from dreamsteer_jax.data.generate import generate_dataset
     from dreamsteer_jax.eval.report import run_meta, write_results
     from dreamsteer_jax.train.entry import COMPONENT_DIRS, finalize_bundle, train_component
@@ -70,8 +75,9 @@ def main(args: Args) -> None:
     unknown = set(args.components) - set(TRAIN_SHARE)
     if unknown or not args.components:
         raise ValueError(f"--components: expected a non-empty subset of {sorted(TRAIN_SHARE)}, got {args.components}")
-    if set(args.components) != set(TRAIN_SHARE) and args.base is None:
-        raise ValueError("--base: needed when --components does not train all four (the rest comes from it)")
+    if (set(args.components) != set(TRAIN_SHARE) or args.warm_start) and args.base is None:
+        raise ValueError("--base: needed when --components does not train all four (the rest comes from it) "
+                         "and for --warm-start")
     rows = []
     data = Path(args.data)
     world_kinds = ("expert", "noisy_expert", "play", "primitives")
@@ -97,7 +103,8 @@ def main(args: Args) -> None:
     # components not trained here come from the base bundle, before training: value and world
     # model train on the (possibly copied) tokenizer's latents
     copied = [COMPONENT_DIRS[c] for c in TRAIN_SHARE if c not in args.components]
-    base_manifest = _copy_components(args.base, out, args.preset, copied)
+    base_manifest = read_manifest(args.base, get_config(args.preset)) if args.base is not None else {}
+    _copy_components(args.base, out, args.preset, copied, base_manifest.get("param_dtype", "float32"))
     steps = {"tokenizer": args.tokenizer_steps, "policy": args.policy_steps, "value": args.value_steps,
              "world-model": args.world_model_steps}
     order = tuple((c, ds) for c, ds in (("tokenizer", world), ("policy", dirs["policy"]), ("value", world),
@@ -110,11 +117,13 @@ def main(args: Args) -> None:
             left = args.budget_s - args.reserve_s - (t0 - t_start)
             limit = max(left, 10.0) * TRAIN_SHARE[component] / sum(TRAIN_SHARE[c] for c, _ in order[i:])
         batch = args.policy_batch_size if component == "policy" else None
+        key = COMPONENT_DIRS[component]
+        warm = {"init_from": args.base, "init_step": _trained_steps(base_manifest, key)} if args.warm_start else {}
         history = train_component(component, args.preset, ds, out, steps=steps[component], batch_size=batch,
-                                  seed=args.seed, time_limit_s=limit)
+                                  seed=args.seed, time_limit_s=limit, **warm)
         last = history[-1] if history else {}
-        trained_steps[component] = last.get("step")
-        rows.append({"stage": f"train {component}", "steps": last.get("step"), "time_limit_s": limit,
+        trained_steps[key] = last.get("step")
+        rows.append({"stage": f"train {component}", "steps": last.get("step"), "time_limit_s": limit, **warm,
                      "loss": last.get("loss"),
                      "steps_per_s": last.get("steps_per_s"), "wall_s": time.time() - t0,
                      **({"psnr_train": last["psnr"]} if "psnr" in last else {})})
@@ -124,6 +133,8 @@ def main(args: Args) -> None:
                                              "trained": list(args.components),
                                              "trained_on": jax.devices()[0].device_kind,
                                              "steps": trained_steps,
+                                             **({"warm_started": {c: _trained_steps(base_manifest, c)
+                                                                  for c in trained_steps}} if args.warm_start else {}),
                                              **(_base_provenance(base_manifest, copied) if copied else {})})
     if args.compact:
         compact_bundle(out, args.preset)
@@ -138,6 +149,16 @@ def main(args: Args) -> None:
     write_results("bundle_training", rows, summary, meta, args.results)
 
 
+def _trained_steps(manifest: dict, key: str) -> int:
+    """Steps the bundle described by ``manifest`` trained component ``key`` (its folder name,
+    e.g. ``world_model``) for: its own ``steps`` record, else that of the base it copied the
+    component from (0 when neither says)."""
+    for record in (manifest, manifest.get("base", {})):
+        if key in record.get("steps", {}):
+            return int(record["steps"][key])
+    return 0
+
+
 def _base_provenance(base_manifest: dict, copied: list[str]) -> dict:
     """What the manifest says about the components copied from the base bundle: their names and
     the base manifest's own record of how it was trained (without its config)."""
@@ -145,22 +166,17 @@ def _base_provenance(base_manifest: dict, copied: list[str]) -> dict:
             "base": {k: v for k, v in base_manifest.items() if k not in ("config", "format_version", "components")}}
 
 
-def _copy_components(base: str | None, out: str, preset: str, components: list[str]) -> dict:
-    """Writes ``components`` of the bundle at ``base`` into ``out`` as float32 parameters (the
-    build's own format, compacted with the rest at the end), replacing any left at ``out``.
-    Returns the base bundle's manifest ({} when nothing is copied)."""
-    from dreamsteer_jax.bundle import load_component, read_manifest
+def _copy_components(base: str | None, out: str, preset: str, components: list[str], stored: str) -> None:
+    """Writes ``components`` of the bundle at ``base`` (parameters stored as ``stored``) into
+    ``out`` as float32 parameters (the build's own format, compacted with the rest at the end),
+    replacing any left at ``out``."""
+    from dreamsteer_jax.bundle import load_component
     from dreamsteer_jax.configs import get_config
     from dreamsteer_jax.train import checkpoint
 
-    if not components:
-        return {}
     cfg = get_config(preset)
-    manifest = read_manifest(base, cfg)
-    stored = manifest.get("param_dtype", "float32")
     for c in components:
         checkpoint.save_model(load_component(base, cfg, c, stored), str(Path(out) / c))
-    return manifest
 
 
 def _episode_success_rate(path: str) -> float:

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 
 import jax
@@ -199,3 +200,18 @@ def test_training_resumes_at_the_saved_step(tmp_path, trained, vision_params):
     b = jax.tree.leaves(nnx.filter_state(trained["params"].state, nnx.Param))
     for x, y in zip(a, b):
         np.testing.assert_allclose(x, y, rtol=1e-5, atol=1e-6)
+
+
+def test_warm_start_continues_the_weights_and_the_curriculum(trained, losses, vision_params):
+    cfg = dataclasses.replace(TRAIN_CFG, steps=6)
+    run = lambda **warm: wt.train_world_model(WCFG, TOK, vision_params, get_batch, cfg, None,  # noqa: E731
+                                              loss_cfg=LOSS_CFG, progress=False, **warm)[1]
+    fresh = run()
+    warm = run(init=trained["params"].merge(), init_step=TRAIN_CFG.steps)
+    assert {r["objective"] for r in fresh} == {L.TEACHER_FORCING}  # steps < tf_only_steps
+    assert L.OPEN_LOOP in {r["objective"] for r in warm}  # the curriculum went on at step 60
+    # step 1's loss is the initial weights' loss on batch 0: the trained ones, not a fresh init
+    start = nnx.state(wt.WMTrainModule(trained["params"].merge(), TOK, vision_params))
+    expected = float(losses[warm[0]["objective"]](start, jbatch(get_batch(0)))[0])
+    assert warm[0]["loss"] == pytest.approx(expected, rel=1e-4)
+    assert fresh[0]["loss"] != pytest.approx(warm[0]["loss"], rel=1e-2)

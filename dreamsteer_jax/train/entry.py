@@ -51,9 +51,14 @@ def _tokenizer_params(cfg: Config, path: str | None, out: str):
 
 def train_component(component: str, preset: str, data: Sequence[str], out: str, steps: int | None = None,
                     batch_size: int | None = None, tokenizer: str | None = None, seed: int = 0,
-                    progress: bool = True, time_limit_s: float | None = None) -> list[dict]:
+                    progress: bool = True, time_limit_s: float | None = None, init_from: str | None = None,
+                    init_step: int = 0) -> list[dict]:
     """Trains ``component`` on ``data`` into ``out/<component>``; returns the logged metrics.
-    ``time_limit_s``: stop early (and save) after this much training wall time."""
+    ``time_limit_s``: stop early (and save) after this much training wall time.
+    ``init_from``: a bundle folder whose ``component`` this run continues (warm start: its
+    weights, a fresh optimizer and schedule); ``init_step``: the steps those weights were trained
+    (the world model's curriculum continues from there). A run folder with checkpoints under
+    ``out`` still resumes from them first."""
     if component not in COMPONENT_DIRS:
         raise KeyError(f"component {component!r} unknown; valid: {sorted(COMPONENT_DIRS)}")
     if not data:
@@ -63,12 +68,18 @@ def train_component(component: str, preset: str, data: Sequence[str], out: str, 
     workers = max(1, min(8, (os.cpu_count() or 2) - 1))
     batches = lambda loader: Prefetcher(loader.batch, workers=workers)  # noqa: E731  (same batches, built ahead)
     run_dir = os.path.join(out, "runs", COMPONENT_DIRS[component])
+    init = None
+    if init_from is not None:
+        from dreamsteer_jax.bundle import load_component, read_manifest
+
+        stored = read_manifest(init_from, cfg).get("param_dtype", "float32")
+        init = load_component(init_from, cfg, COMPONENT_DIRS[component], stored)
     if component == "tokenizer":
         from dreamsteer_jax.train.tokenizer_train import train_tokenizer
 
         loader = WindowLoader(data, window=1, batch_size=tc.batch_size, seed=seed,
                               fields=("images", "view_mask", "valid"))
-        _, history = train_tokenizer(cfg.vision, batches(loader), tc, run_dir, progress=progress)
+        _, history = train_tokenizer(cfg.vision, batches(loader), tc, run_dir, progress=progress, init=init)
         _move(run_dir, "tokenizer", out)
     elif component == "world-model":
         from dreamsteer_jax.train.wm_train import train_world_model
@@ -76,14 +87,15 @@ def train_component(component: str, preset: str, data: Sequence[str], out: str, 
         vision_params = _tokenizer_params(cfg, tokenizer, out)
         loader = WindowLoader(data, window=cfg.train.wm_window, batch_size=tc.batch_size, seed=seed)
         _, history = train_world_model(cfg.world_model, vision_lib.ConvTokenizer(cfg.vision), vision_params,
-                                       batches(loader), tc, run_dir, loss_cfg=cfg.train.wm_loss, progress=progress)
+                                       batches(loader), tc, run_dir, loss_cfg=cfg.train.wm_loss, progress=progress,
+                                       init=init, init_step=init_step)
         _move(run_dir, "world_model", out)
     elif component == "policy":
         from dreamsteer_jax.train.policy_train import train_policy
 
         loader = WindowLoader(data, window=cfg.policy.horizon + 1, batch_size=tc.batch_size, seed=seed,
                               episode_filter=lambda m: m["kind"] == "noisy_expert")
-        _, history = train_policy(cfg.policy, batches(loader), tc, run_dir, progress=progress)
+        _, history = train_policy(cfg.policy, batches(loader), tc, run_dir, progress=progress, init=init)
         _move(run_dir, "model", out, "policy")
     else:
         from dreamsteer_jax.train.value_train import tokenizer_reconstruct, train_value
@@ -92,7 +104,8 @@ def train_component(component: str, preset: str, data: Sequence[str], out: str, 
         reconstruct = tokenizer_reconstruct(vision_lib.ConvTokenizer(cfg.vision), vision_params,
                                             cfg.vision.num_views, cfg.value.view_index)
         loader = WindowLoader(data, window=2 * cfg.value.max_gap + 1, batch_size=tc.batch_size, seed=seed)
-        _, history = train_value(cfg.value, batches(loader), tc, run_dir, reconstruct=reconstruct, progress=progress)
+        _, history = train_value(cfg.value, batches(loader), tc, run_dir, reconstruct=reconstruct, progress=progress,
+                                 init=init)
         _move(run_dir, "model", out, "value")
     return history
 

@@ -220,20 +220,26 @@ def train_policy(
     out_dir: str | None,
     stats_batches: int = 4,
     progress: bool = True,
+    init: FlowPolicyModel | None = None,
 ) -> tuple[FlowPolicyModel, list[dict]]:
     """Behaviour cloning through ``trainer.fit``; returns (trained model, metric rows).
 
     ``get_batch(step)`` returns window batches (T >= H) of the data contract, deterministic in
     step. Normalisation statistics come from the first ``stats_batches`` batches. With an
     ``out_dir`` the final parameters are also saved to ``out_dir/model`` (``checkpoint.save_model``).
+    ``init``: a trained policy to continue from (warm start; its normalisation statistics are
+    kept, since its weights were fit to them) instead of a fresh one.
     """
     tokenizer = text_lib.Tokenizer.from_config(cfg.text)
 
     def examples(step: int) -> dict[str, np.ndarray]:
         return policy_examples(get_batch(step), tokenizer, cfg.horizon)
 
-    model = FlowPolicyModel(cfg, rngs=nnx.Rngs(train_cfg.seed))
-    model.set_stats(**action_stats([examples(i) for i in range(stats_batches)]))
+    if init is None:
+        model = FlowPolicyModel(cfg, rngs=nnx.Rngs(train_cfg.seed))
+        model.set_stats(**action_stats([examples(i) for i in range(stats_batches)]))
+    else:
+        model = init
     model, history = trainer.fit(
         model, {"flow": policy_loss}, lambda step: "flow", examples, train_cfg, out_dir, progress=progress
     )

@@ -58,10 +58,12 @@ def train_tokenizer(
     *,
     mesh: jax.sharding.Mesh | None = None,
     progress: bool = True,
+    init: ConvTokenizerNet | None = None,
 ) -> tuple[ModelParams, list[dict]]:
-    """Trains a fresh tokenizer; returns its ``ModelParams`` (use with ``ConvTokenizer(cfg)``)
-    and the logged metrics. With ``out_dir`` the final parameters go to ``out_dir/tokenizer``."""
-    model = ConvTokenizerNet(cfg, rngs=nnx.Rngs(train_cfg.seed))
+    """Trains a fresh tokenizer (or continues ``init``, a trained one); returns its ``ModelParams``
+    (use with ``ConvTokenizer(cfg)``) and the logged metrics. With ``out_dir`` the final
+    parameters go to ``out_dir/tokenizer``."""
+    model = init if init is not None else ConvTokenizerNet(cfg, rngs=nnx.Rngs(train_cfg.seed))
     trained, history = fit(model, {RECON: recon_loss}, lambda s: RECON, get_batch, train_cfg, out_dir, mesh=mesh, progress=progress)
     params = ModelParams.of(trained)
     if out_dir is not None:

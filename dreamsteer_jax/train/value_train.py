@@ -148,11 +148,13 @@ def train_value(
     out_dir: str | None,
     reconstruct: Reconstruct | None = None,
     progress: bool = True,
+    init: ValueModel | None = None,
 ) -> tuple[ValueModel, list[dict]]:
     """Trains the critic through ``trainer.fit``; returns (trained model, metric rows).
 
     Pair sampling is deterministic in ``(train_cfg.seed, step)``, so resumed runs see the same
     pairs. With an ``out_dir`` the final parameters are also saved to ``out_dir/model``.
+    ``init``: a trained critic to continue from (warm start) instead of a fresh one.
     """
     tokenizer = text_lib.Tokenizer.from_config(cfg.text)
 
@@ -160,7 +162,7 @@ def train_value(
         rng = np.random.default_rng([train_cfg.seed, step])
         return value_pairs(get_batch(step), tokenizer, cfg, rng, reconstruct)
 
-    model = ValueModel(cfg, rngs=nnx.Rngs(train_cfg.seed))
+    model = init if init is not None else ValueModel(cfg, rngs=nnx.Rngs(train_cfg.seed))
     model, history = trainer.fit(
         model, {"value": value_loss}, lambda step: "value", pairs, train_cfg, out_dir, progress=progress
     )

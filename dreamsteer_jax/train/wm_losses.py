@@ -70,11 +70,13 @@ def open_loop_fraction(cfg: WMLossConfig, step: int) -> float:
     return cfg.max_open_loop_fraction * min(1.0, (step - cfg.tf_only_steps + 1) / cfg.ramp_steps)
 
 
-def curriculum(cfg: WMLossConfig) -> Callable[[int], str]:
-    """``step -> objective name`` (the trainer's ``schedule``)."""
+def curriculum(cfg: WMLossConfig, offset: int = 0) -> Callable[[int], str]:
+    """``step -> objective name`` (the trainer's ``schedule``); ``offset``: curriculum steps
+    already done before this run's step 0 (a warm start)."""
 
     def schedule(step: int) -> str:
-        return OPEN_LOOP if (step * _PHI) % 1.0 < open_loop_fraction(cfg, step) else TEACHER_FORCING
+        s = step + offset
+        return OPEN_LOOP if (s * _PHI) % 1.0 < open_loop_fraction(cfg, s) else TEACHER_FORCING
 
     return schedule
 

@@ -96,8 +96,12 @@ def train_world_model(
     loss_cfg: WMLossConfig | None = None,
     mesh: jax.sharding.Mesh | None = None,
     progress: bool = True,
+    init: WorldModel | None = None,
+    init_step: int = 0,
 ) -> tuple[ModelParams, list[dict]]:
-    """Trains a fresh ``wm_cfg`` world model (init from ``train_cfg.seed``) on the curriculum.
+    """Trains a fresh ``wm_cfg`` world model (init from ``train_cfg.seed``), or continues ``init``
+    (a trained one: warm start), on the curriculum. ``init_step``: the steps ``init`` was already
+    trained; the curriculum continues from there (a warm start does not repeat teacher forcing only).
 
     Returns the world model's ``ModelParams`` (tokenizer not included) and the logged metrics.
     With ``out_dir``: resumable (orbax checkpoints under ``out_dir/checkpoints``), metrics in
@@ -110,10 +114,10 @@ def train_world_model(
         raise ValueError(f"get_batch: windows of {t} frames; teacher forcing needs >= 2")
     if loss_cfg.max_open_loop_fraction > 0 and t < loss_cfg.window:
         raise ValueError(f"get_batch: windows of {t} frames; h_rollout={loss_cfg.h_rollout} needs >= {loss_cfg.window}")
-    wm = WorldModel(wm_cfg, rngs=nnx.Rngs(train_cfg.seed))
+    wm = init if init is not None else WorldModel(wm_cfg, rngs=nnx.Rngs(train_cfg.seed))
     module = WMTrainModule(wm, tokenizer, vision_params)
     trained, history = fit(
-        module, make_losses(loss_cfg), L.curriculum(loss_cfg), get_batch, train_cfg, out_dir, mesh=mesh, progress=progress
+        module, make_losses(loss_cfg), L.curriculum(loss_cfg, init_step), get_batch, train_cfg, out_dir, mesh=mesh, progress=progress
     )
     params = ModelParams.of(trained.wm)
     if out_dir is not None:
