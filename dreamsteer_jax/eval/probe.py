@@ -14,6 +14,7 @@ true simulator and in the world model, and returns per candidate and step:
                           separates the world model's errors from the decoder's
   gain            [C]     true privileged progress gain over the chunk
   real / imagined [C, H, h, w, 3] frames of the scored view (for videos)
+  source, actions [C], [C, H, 7] where each candidate came from and its actions
 
 ``probe_states`` drives a batch of held-out episodes with the noisy expert for a few steps so the
 probed states cover reach, grasp and transport, not only the initial scene.
@@ -59,7 +60,7 @@ def make_probe(env, system: SteerSystem, cfg: SteerConfig):
             score_imagined=score(current_imagined, imagined),
             score_reconstructed=score(current_imagined, decode_view(system, params, z_true, v)),
             gain=progress[:, -1] - env.privileged(state).progress, real=real, imagined=imagined,
-            source=cands.source,
+            source=cands.source, actions=cands.actions,
         )
 
     return probe

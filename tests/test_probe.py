@@ -1,0 +1,74 @@
+"""The open-loop probe (``eval.probe``) on the tiny preset with random weights: output shapes and
+the definitions the quality reports rest on (copy-last baseline, scores of real and reconstructed
+frames, progress gain)."""
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from dreamsteer_jax.bundle import random_bundle
+from dreamsteer_jax.eval.closed_loop import instruction_table
+from dreamsteer_jax.eval.probe import make_probe, probe_states
+from dreamsteer_jax.models import text as text_lib
+from dreamsteer_jax.sim.env import make_env
+from dreamsteer_jax.steer.candidates import SOURCE_PRIMITIVE
+from dreamsteer_jax.steer.pipeline import SteerConfig, decode_view, score_frames, true_rollouts
+
+SAMPLES, STATES = 2, 2
+
+
+@pytest.fixture(scope="module")
+def probed():
+    cfg, system, params = random_bundle("tiny")
+    env = make_env("heldout_ood", dataclasses.replace(cfg.env, episode_length=20))
+    steer_cfg = SteerConfig(max_samples=SAMPLES, horizon=cfg.policy.horizon)
+    keys = jax.random.split(jax.random.key(0), 2 * STATES)
+    states = probe_states(env, keys[:STATES], np.array([0, 2]))
+    table = jnp.asarray(instruction_table(env, text_lib.Tokenizer.from_config(cfg.policy.text)))
+    tokens = table[states.target_object, states.receptacle]
+    probe = jax.jit(jax.vmap(make_probe(env, system, steer_cfg), in_axes=(None, 0, 0, 0)))
+    out = jax.device_get(probe(params, states, tokens, keys[STATES:]))
+    return dict(cfg=cfg, system=system, params=params, env=env, states=states, tokens=tokens, out=out,
+                steer_cfg=steer_cfg)
+
+
+def _state(states, i):
+    return jax.tree.map(lambda x: x[i], states)
+
+
+def test_shapes_and_sources(probed):
+    out, h = probed["out"], probed["cfg"].policy.horizon
+    c = SAMPLES + 8
+    s = probed["cfg"].env.render.height
+    for k in ("mse_world_model", "mse_copy_last"):
+        assert out[k].shape == (STATES, c, h) and np.isfinite(out[k]).all() and (out[k] >= 0).all()
+    for k in ("score_real", "score_imagined", "score_reconstructed", "gain"):
+        assert out[k].shape == (STATES, c) and np.isfinite(out[k]).all(), k
+    assert out["real"].shape == out["imagined"].shape == (STATES, c, h, s, s, 3)
+    assert out["real"].dtype == out["imagined"].dtype == np.uint8
+    assert ((out["source"] >= SOURCE_PRIMITIVE).sum(1) == 8).all()
+
+
+def test_real_scores_and_gain_follow_their_definitions(probed):
+    """Rolled out again from the probed state, the candidates give the same true frames;
+    score_real scores them from the observed frame, score_reconstructed scores them through the
+    tokenizer from the reconstructed observed frame; gain is the privileged progress change."""
+    system, params, env, out = probed["system"], probed["params"], probed["env"], probed["out"]
+    v = probed["steer_cfg"].score_view
+    state, tokens = _state(probed["states"], 1), probed["tokens"][1]
+    obs = env.observe(state)
+    images, progress = true_rollouts(env, state, jnp.asarray(out["actions"][1]))
+    # jitted-and-vmapped vs eager rendering may round a pixel differently
+    np.testing.assert_allclose(np.asarray(images[:, :, v], int), np.asarray(out["real"][1], int), atol=1)
+    np.testing.assert_allclose(out["gain"][1], progress[:, -1] - env.privileged(state).progress, atol=1e-6)
+    encode = lambda im: system.vision.encode(params.vision, im)  # noqa: E731
+    recon = decode_view(system, params, jax.vmap(jax.vmap(encode))(images), v)
+    current_recon = decode_view(system, params, encode(obs.images)[None, None], v)[0, 0]
+    for cand in (0, SAMPLES):  # a policy sample and a primitive
+        real = score_frames(system, params, obs.images[v], jnp.asarray(out["real"][1, cand]), tokens)
+        np.testing.assert_allclose(out["score_real"][1, cand], real, rtol=1e-3, atol=1e-3)
+        rec = score_frames(system, params, current_recon, recon[cand], tokens)
+        np.testing.assert_allclose(out["score_reconstructed"][1, cand], rec, rtol=1e-3, atol=1e-3)
