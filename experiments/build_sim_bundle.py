@@ -151,11 +151,11 @@ def main(args: Args) -> None:
 
 def _trained_steps(manifest: dict, key: str) -> int:
     """Steps the bundle described by ``manifest`` trained component ``key`` (its folder name,
-    e.g. ``world_model``) for: its own ``steps`` record, else that of the base it copied the
-    component from (0 when neither says)."""
+    e.g. ``world_model``) for in total: its own ``steps`` record plus the steps it was warm-started
+    from, else the record of the base it copied the component from (0 when neither says)."""
     for record in (manifest, manifest.get("base", {})):
         if key in record.get("steps", {}):
-            return int(record["steps"][key])
+            return int(record["steps"][key]) + int(record.get("warm_started", {}).get(key, 0))
     return 0
 
 
