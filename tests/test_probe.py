@@ -18,6 +18,7 @@ from dreamsteer_jax.steer.candidates import SOURCE_PRIMITIVE
 from dreamsteer_jax.steer.pipeline import SteerConfig, decode_view, score_frames, true_rollouts
 
 SAMPLES, STATES = 2, 2
+pytestmark = pytest.mark.xdist_group("probe")  # one worker builds the module fixture once
 
 
 @pytest.fixture(scope="module")

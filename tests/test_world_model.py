@@ -144,7 +144,9 @@ def test_vmap_over_candidates_equals_loop(params, fns, seed):
     stacked = jax.tree.map(lambda *xs: jnp.stack(xs), *per)
     batched = fns["vrollout"](params, z, stacked, ALL)
     loop = jnp.stack([fns["rollout"](params, z, p, ALL) for p in per])
-    np.testing.assert_allclose(batched, loop, rtol=1e-5, atol=1e-5)
+    # float32: batched and per-candidate matmuls reduce in different orders; over 5 imagined
+    # steps that reaches ~1e-5 absolute on entries of order 1 (1.1e-5 seen in a suite run)
+    np.testing.assert_allclose(batched, loop, rtol=1e-5, atol=5e-5)
     ctx = dict(base, actions=base["actions"][: tctx - 1])
     shared = fns["candidates"](params, z, ctx, chunks, ALL)
     chex.assert_shape(shared, (c, h, V, P, DX))
