@@ -97,8 +97,12 @@ def _component_cfg(cfg: Config, component: str):
     return {"tokenizer": cfg.vision, "world_model": cfg.world_model, "policy": cfg.policy, "value": cfg.value}[component]
 
 
-def load_component(path: str | os.PathLike, cfg: Config, component: str, stored_dtype: str = "float32") -> nnx.Module:
-    """One trained module of a bundle, as float32 (bundles may store parameters in bfloat16)."""
+def load_component(path: str | os.PathLike, cfg: Config, component: str, stored_dtype: str | None = None
+                   ) -> nnx.Module:
+    """One trained module of a bundle, as float32 (bundles may store parameters in bfloat16).
+    ``stored_dtype``: the bundle's ``param_dtype``; None reads it from the manifest."""
+    if stored_dtype is None:
+        stored_dtype = read_manifest(path, cfg).get("param_dtype", "float32")
     cls, ccfg = MODULES[component], _component_cfg(cfg, component)
     template = _cast_params(nnx.eval_shape(lambda: cls(ccfg, rngs=nnx.Rngs(0))), jnp.dtype(stored_dtype))
     return _cast_params(checkpoint.load_model(template, str(Path(path) / component)), jnp.float32)

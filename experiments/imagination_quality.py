@@ -94,14 +94,14 @@ def main(args: Args) -> None:
               "what": "trajectory score (true frames) vs true progress gain, all chunks"},
              {"metric": "pairwise_accuracy", "value": pairwise_ranking_accuracy(s_real, gain, groups),
               "n": int(n_states), "what": "ordering of chunks from the same state (pairs with different gains)"}]
-    for suffix, frames in (("imagined", "decoded imagined frames: what steering sees"),
-                           ("reconstructed", "true frames through the tokenizer: the decoder's domain without "
-                                             "the world model's errors")):
+    for suffix, frames, why in (("imagined", "decoded imagined frames", "what steering sees"),
+                                ("reconstructed", "true frames through the tokenizer",
+                                 "the decoder's domain without the world model's errors")):
         s_k = res[f"score_{suffix}"].ravel()
         vrows.append({"metric": f"spearman_{suffix}", "value": spearman(s_k, gain), "n": int(s_k.size),
-                      "what": f"trajectory score ({frames}) vs true progress gain"})
+                      "what": f"trajectory score ({frames}: {why}) vs true progress gain"})
         vrows.append({"metric": f"pairwise_accuracy_{suffix}", "value": pairwise_ranking_accuracy(s_k, gain, groups),
-                      "n": int(n_states), "what": f"as pairwise_accuracy, scoring {frames.split(':')[0]}"})
+                      "n": int(n_states), "what": f"as pairwise_accuracy, scoring {frames}"})
     vrows += selection_rows(res)
     write_results("value_quality", vrows, {"_".join(filter(None, (r["metric"], r.get("selector")))): r["value"]
                                            for r in vrows}, meta("value_quality"),

@@ -50,15 +50,15 @@ def make_probe(env, system: SteerSystem, cfg: SteerConfig):
         v = cfg.score_view
         real = images[:, :, v]
         imagined = decode_view(system, params, z_hat, v)
-        current_imagined = (decode_frame_view(system, params, z0, v) if cfg.reconstruct_current
+        current_decoded = (decode_frame_view(system, params, z0, v) if cfg.reconstruct_current
                             else obs.images[v])  # as steer.pipeline scores it
         score = lambda current, frames: jax.vmap(  # noqa: E731
             lambda f: score_frames(system, params, current, f, tokens))(frames)
         return dict(
             mse_world_model=mse(z_hat), mse_copy_last=mse(jnp.broadcast_to(z0, z_true.shape)),
             score_real=score(obs.images[v], real),
-            score_imagined=score(current_imagined, imagined),
-            score_reconstructed=score(current_imagined, decode_view(system, params, z_true, v)),
+            score_imagined=score(current_decoded, imagined),
+            score_reconstructed=score(current_decoded, decode_view(system, params, z_true, v)),
             gain=progress[:, -1] - env.privileged(state).progress, real=real, imagined=imagined,
             source=cands.source, actions=cands.actions,
         )

@@ -70,10 +70,9 @@ def train_component(component: str, preset: str, data: Sequence[str], out: str, 
     run_dir = os.path.join(out, "runs", COMPONENT_DIRS[component])
     init = None
     if init_from is not None:
-        from dreamsteer_jax.bundle import load_component, read_manifest
+        from dreamsteer_jax.bundle import load_component
 
-        stored = read_manifest(init_from, cfg).get("param_dtype", "float32")
-        init = load_component(init_from, cfg, COMPONENT_DIRS[component], stored)
+        init = load_component(init_from, cfg, COMPONENT_DIRS[component])
     if component == "tokenizer":
         from dreamsteer_jax.train.tokenizer_train import train_tokenizer
 
