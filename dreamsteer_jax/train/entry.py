@@ -14,6 +14,7 @@ Data selection follows the paper's split of responsibilities:
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import os
 from pathlib import Path
@@ -66,46 +67,48 @@ def train_component(component: str, preset: str, data: Sequence[str], out: str, 
     cfg = get_config(preset)
     tc = _train_cfg(cfg, component, steps, batch_size, seed, time_limit_s)
     workers = max(1, min(8, (os.cpu_count() or 2) - 1))
-    batches = lambda loader: Prefetcher(loader.batch, workers=workers)  # noqa: E731  (same batches, built ahead)
+    prefetchers = contextlib.ExitStack()  # closes the worker threads when training ends or fails
+    batches = lambda loader: prefetchers.enter_context(Prefetcher(loader.batch, workers=workers))  # noqa: E731
     run_dir = os.path.join(out, "runs", COMPONENT_DIRS[component])
     init = None
     if init_from is not None:
         from dreamsteer_jax.bundle import load_component
 
         init = load_component(init_from, cfg, COMPONENT_DIRS[component])
-    if component == "tokenizer":
-        from dreamsteer_jax.train.tokenizer_train import train_tokenizer
+    with prefetchers:
+        if component == "tokenizer":
+            from dreamsteer_jax.train.tokenizer_train import train_tokenizer
 
-        loader = WindowLoader(data, window=1, batch_size=tc.batch_size, seed=seed,
-                              fields=("images", "view_mask", "valid"))
-        _, history = train_tokenizer(cfg.vision, batches(loader), tc, run_dir, progress=progress, init=init)
-        _move(run_dir, "tokenizer", out)
-    elif component == "world-model":
-        from dreamsteer_jax.train.wm_train import train_world_model
+            loader = WindowLoader(data, window=1, batch_size=tc.batch_size, seed=seed,
+                                  fields=("images", "view_mask", "valid"))
+            _, history = train_tokenizer(cfg.vision, batches(loader), tc, run_dir, progress=progress, init=init)
+            _move(run_dir, "tokenizer", out)
+        elif component == "world-model":
+            from dreamsteer_jax.train.wm_train import train_world_model
 
-        vision_params = _tokenizer_params(cfg, tokenizer, out)
-        loader = WindowLoader(data, window=cfg.train.wm_window, batch_size=tc.batch_size, seed=seed)
-        _, history = train_world_model(cfg.world_model, vision_lib.ConvTokenizer(cfg.vision), vision_params,
-                                       batches(loader), tc, run_dir, loss_cfg=cfg.train.wm_loss, progress=progress,
-                                       init=init, init_step=init_step)
-        _move(run_dir, "world_model", out)
-    elif component == "policy":
-        from dreamsteer_jax.train.policy_train import train_policy
+            vision_params = _tokenizer_params(cfg, tokenizer, out)
+            loader = WindowLoader(data, window=cfg.train.wm_window, batch_size=tc.batch_size, seed=seed)
+            _, history = train_world_model(cfg.world_model, vision_lib.ConvTokenizer(cfg.vision), vision_params,
+                                           batches(loader), tc, run_dir, loss_cfg=cfg.train.wm_loss, progress=progress,
+                                           init=init, init_step=init_step)
+            _move(run_dir, "world_model", out)
+        elif component == "policy":
+            from dreamsteer_jax.train.policy_train import train_policy
 
-        loader = WindowLoader(data, window=cfg.policy.horizon + 1, batch_size=tc.batch_size, seed=seed,
-                              episode_filter=lambda m: m["kind"] == "noisy_expert")
-        _, history = train_policy(cfg.policy, batches(loader), tc, run_dir, progress=progress, init=init)
-        _move(run_dir, "model", out, "policy")
-    else:
-        from dreamsteer_jax.train.value_train import tokenizer_reconstruct, train_value
+            loader = WindowLoader(data, window=cfg.policy.horizon + 1, batch_size=tc.batch_size, seed=seed,
+                                  episode_filter=lambda m: m["kind"] == "noisy_expert")
+            _, history = train_policy(cfg.policy, batches(loader), tc, run_dir, progress=progress, init=init)
+            _move(run_dir, "model", out, "policy")
+        else:
+            from dreamsteer_jax.train.value_train import tokenizer_reconstruct, train_value
 
-        vision_params = _tokenizer_params(cfg, tokenizer, out)
-        reconstruct = tokenizer_reconstruct(vision_lib.ConvTokenizer(cfg.vision), vision_params,
-                                            cfg.vision.num_views, cfg.value.view_index)
-        loader = WindowLoader(data, window=2 * cfg.value.max_gap + 1, batch_size=tc.batch_size, seed=seed)
-        _, history = train_value(cfg.value, batches(loader), tc, run_dir, reconstruct=reconstruct, progress=progress,
-                                 init=init)
-        _move(run_dir, "model", out, "value")
+            vision_params = _tokenizer_params(cfg, tokenizer, out)
+            reconstruct = tokenizer_reconstruct(vision_lib.ConvTokenizer(cfg.vision), vision_params,
+                                                cfg.vision.num_views, cfg.value.view_index)
+            loader = WindowLoader(data, window=2 * cfg.value.max_gap + 1, batch_size=tc.batch_size, seed=seed)
+            _, history = train_value(cfg.value, batches(loader), tc, run_dir, reconstruct=reconstruct, progress=progress,
+                                     init=init)
+            _move(run_dir, "model", out, "value")
     return history
 
 
