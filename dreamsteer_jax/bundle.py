@@ -152,6 +152,16 @@ def random_bundle(preset: str, seed: int = 0) -> tuple[Config, SteerSystem, Stee
     return cfg, SteerSystem(policy=policy, vision=vision, value=critic), params
 
 
+def load_bundle_or_random(path: str | os.PathLike | None, preset: str) -> tuple[Config, SteerSystem, SteerParams]:
+    """``load_bundle`` where ``path`` (default: the shipped bundle of ``preset``) holds one, else
+    ``random_bundle(preset)``; says which it used (notebooks, which must also run without one)."""
+    if has_bundle(path, preset):
+        print(f"loaded the {preset} bundle from {path or 'the package'}")
+        return load_bundle(path, preset)
+    print(f"no {preset} bundle: random weights (imagined frames are noise, scores meaningless)")
+    return random_bundle(preset)
+
+
 
 
 def save_random_bundle(out: str | os.PathLike, preset: str, seed: int = 0) -> Path:

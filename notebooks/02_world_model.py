@@ -22,7 +22,7 @@ matplotlib.use(os.environ.get("MPLBACKEND", "Agg"))
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
-from dreamsteer_jax.bundle import has_bundle, load_bundle, random_bundle  # noqa: E402
+from dreamsteer_jax.bundle import load_bundle_or_random  # noqa: E402
 from dreamsteer_jax.models import text as text_lib  # noqa: E402
 from dreamsteer_jax.sim import expert as expert_lib  # noqa: E402
 from dreamsteer_jax.sim.env import make_env  # noqa: E402
@@ -43,12 +43,7 @@ os.makedirs(OUT, exist_ok=True)
 # refuses a bundle trained with a different one. Without a bundle, random weights of the preset.
 
 # %%
-if has_bundle(CHECKPOINTS, PRESET):
-    cfg, system, params = load_bundle(CHECKPOINTS, PRESET)
-    print(f"loaded the {PRESET} bundle from {CHECKPOINTS or 'the package'}")
-else:
-    cfg, system, params = random_bundle(PRESET)
-    print(f"no {PRESET} bundle: random weights (the imagined frames will be noise)")
+cfg, system, params = load_bundle_or_random(CHECKPOINTS, PRESET)
 steer_cfg = cfg.steer
 for part in ("vision", "world_model", "policy", "value"):
     print(f"{part:12s} {sum(x.size for x in jax.tree.leaves(getattr(params, part))) / 1e6:.2f}M parameters")

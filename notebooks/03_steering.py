@@ -22,7 +22,7 @@ matplotlib.use(os.environ.get("MPLBACKEND", "Agg"))
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
-from dreamsteer_jax.bundle import has_bundle, load_bundle, random_bundle  # noqa: E402
+from dreamsteer_jax.bundle import load_bundle_or_random  # noqa: E402
 from dreamsteer_jax.eval.closed_loop import run_episodes, summarize  # noqa: E402
 from dreamsteer_jax.eval.demo import steering_frames  # noqa: E402
 from dreamsteer_jax.eval.report import markdown_table  # noqa: E402
@@ -39,12 +39,7 @@ STEPS = int(os.environ.get("DREAMSTEER_NOTEBOOK_STEPS", 60))
 OUT = os.environ.get("DREAMSTEER_NOTEBOOK_OUT", "notebook_out")
 os.makedirs(OUT, exist_ok=True)
 
-if has_bundle(CHECKPOINTS, PRESET):
-    cfg, system, params = load_bundle(CHECKPOINTS, PRESET)
-    print(f"loaded the {PRESET} bundle from {CHECKPOINTS or 'the package'}")
-else:
-    cfg, system, params = random_bundle(PRESET)
-    print(f"no {PRESET} bundle: random weights (imagined frames are noise, scores meaningless)")
+cfg, system, params = load_bundle_or_random(CHECKPOINTS, PRESET)
 env = make_env("heldout_ood", dataclasses.replace(cfg.env, episode_length=STEPS))
 tok = text_lib.Tokenizer.from_config(cfg.policy.text)
 
