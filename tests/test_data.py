@@ -90,6 +90,23 @@ def test_filter_and_errors(dataset, tmp_path):
         read_manifest(tmp_path / "bad")
 
 
+def test_optional_target_field_round_trips_and_is_required_only_when_asked(dataset, tmp_path):
+    eps = _episodes(2, 6, [6, 4])
+    eps["target_pos"] = np.random.default_rng(0).normal(size=(2, 6, 3)).astype(np.float32)
+    ShardWriter(tmp_path / "sim", config={}).add(eps, _meta(2))
+    fields = ("joint_pos", "valid", "target_pos")
+    batch = WindowLoader(tmp_path / "sim", window=3, batch_size=5, fields=fields).batch(0)
+    t = batch["joint_pos"][..., 0].astype(int)  # the step index
+    episode = batch["object_id"]
+    np.testing.assert_array_equal(batch["target_pos"], eps["target_pos"][episode[:, None], t])
+    assert "target_pos" not in WindowLoader(tmp_path / "sim", window=3, batch_size=2).batch(0)
+    # a dataset without it (imported data) still loads, but not when the label is asked for
+    with pytest.raises(KeyError, match="has no field\\(s\\) \\['target_pos'\\]"):
+        WindowLoader(dataset, window=2, batch_size=2, fields=fields)
+    with pytest.raises(ValueError, match="'target_pos': expected leading shape"):
+        ShardWriter(tmp_path / "bad").add({**eps, "target_pos": eps["target_pos"][:, :3]}, _meta(2))
+
+
 def test_writer_rejects_bad_arrays(tmp_path):
     w = ShardWriter(tmp_path / "x")
     eps = _episodes(2, 4, [4, 4])

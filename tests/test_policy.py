@@ -198,6 +198,34 @@ def test_tiny_policy_overfits_demos(overfit):
     assert err < 0.3 * err0 and err < 0.5 * still, (err, err0, still)
 
 
+def test_auxiliary_target_head_learns_and_leaves_sampling_alone():
+    cfg = dataclasses.replace(CFG, target_loss_weight=1.0)
+    raw = PT.fake_batch(8, H + 1, seed=0)
+    # the label: where the named cube is drawn (view 0 in fake_batch), read off its colour
+    ex0 = PT.policy_examples(raw, TOK, H)
+    colours = np.array([PT._COLORS[i.split()[3]] for i in raw["instruction"]])
+    hit = np.all(raw["images"][:, 0, 0] == colours[:, None, None], axis=-1)  # [B, h, w]
+    ys, xs = [np.array([np.nonzero(m)[k].mean() for m in hit]) for k in (0, 1)]
+    raw["target_pos"] = np.repeat(np.stack([xs / 32, ys / 32, np.zeros_like(xs)], -1)[:, None], H + 1, 1)
+    raw["target_pos"] = raw["target_pos"].astype(np.float32)
+    tcfg = trainer.TrainConfig(steps=120, batch_size=8, lr=3e-3, warmup_steps=10, weight_decay=0.0, log_every=20,
+                               ckpt_every=10_000)
+    model, history = PT.train_policy(cfg, lambda step: raw, tcfg, None, stats_batches=1, progress=False)
+    target = [row["target_mse"] for row in history]
+    assert target[-1] < 0.3 * target[0], target
+    # sampling is the same function with or without the head
+    plain = P.FlowPolicyModel(CFG, rngs=nnx.Rngs(0))
+    with_head = P.FlowPolicyModel(cfg, rngs=nnx.Rngs(0))
+    obs = make_obs(1)
+    a = plain.sample(obs, TOKENS, jax.random.key(2), 2)
+    b = with_head.sample(obs, TOKENS, jax.random.key(2), 2)
+    np.testing.assert_allclose(a, b, atol=1e-6)
+    with pytest.raises(KeyError, match="needs a 'target_pos' label"):
+        PT.policy_loss(with_head, jax.tree.map(jnp.asarray, ex0), jax.random.key(0))
+    with pytest.raises(ValueError, match="PolicyConfig.target_loss_weight"):
+        dataclasses.replace(CFG, target_loss_weight=-1.0)
+
+
 def test_stats_are_stored_with_the_params(overfit):
     _, model, _, examples = overfit
     stats = PT.action_stats([jax.tree.map(np.asarray, examples)])

@@ -52,7 +52,8 @@ def make_recorder(env: Env, kinds: Sequence[str], noise_scale: float = 1.0, step
             s_next = env.step(s, a)
             rec = dict(images=obs.images, view_mask=obs.view_mask, joint_pos=obs.joint_pos, ee_pos=obs.ee_pos,
                        ee_quat=obs.ee_quat, gripper_width=obs.gripper_width, actions=a,
-                       joint_targets=s_next.joint_target, progress=priv.progress, success=priv.success)
+                       joint_targets=s_next.joint_target, progress=priv.progress, success=priv.success,
+                       target_pos=priv.grasp_point)
             return s_next, rec
 
         final, rec = jax.lax.scan(body, state, jnp.arange(steps))
@@ -100,7 +101,7 @@ def generate_dataset(kind: str | Sequence[str], task: str, episodes: int, out: s
         rec = jax.device_get(record(keys[idx], jnp.asarray(kind_of[idx], jnp.int32)))
         rec = {k: np.asarray(v)[:n] for k, v in rec.items()}
         arrays = {k: rec[k] for k in ("images", "view_mask", "joint_pos", "ee_pos", "ee_quat", "gripper_width",
-                                      "actions", "joint_targets", "progress", "success", "valid")}
+                                      "actions", "joint_targets", "progress", "success", "valid", "target_pos")}
         arrays = {k: v.astype(np.float32) if v.dtype == np.float64 else v for k, v in arrays.items()}
         arrays["object_id"] = rec["object_id"]
         arrays["episode_success"] = rec["episode_success"].astype(bool)

@@ -15,7 +15,7 @@ from typing import Any, Callable, Mapping, Sequence
 
 import numpy as np
 
-from dreamsteer_jax.data.shards import EPISODE_FIELDS, STEP_FIELDS, load_shard, read_manifest
+from dreamsteer_jax.data.shards import EPISODE_FIELDS, OPTIONAL_STEP_FIELDS, STEP_FIELDS, load_shard, read_manifest
 
 EpisodeFilter = Callable[[Mapping[str, Any]], bool]
 
@@ -30,7 +30,8 @@ class WindowLoader:
       seed: data-order seed; batch(step) depends only on (seed, step).
       episode_filter: keeps an episode when it returns True for its metadata dict
         (keys: instruction, task, kind, object, ...). ``None`` keeps everything.
-      fields: per-step fields to return (default: all).
+      fields: per-step fields to return (default: all of ``STEP_FIELDS``); may name
+        ``OPTIONAL_STEP_FIELDS`` too, which every dataset given must then hold.
     """
 
     def __init__(
@@ -48,9 +49,10 @@ class WindowLoader:
             raise ValueError(f"WindowLoader: window must be >= 1, got {window}")
         if batch_size < 1:
             raise ValueError(f"WindowLoader: batch_size must be >= 1, got {batch_size}")
-        unknown = sorted(set(fields or ()) - set(STEP_FIELDS))
+        valid_fields = (*STEP_FIELDS, *OPTIONAL_STEP_FIELDS)
+        unknown = sorted(set(fields or ()) - set(valid_fields))
         if unknown:
-            raise KeyError(f"WindowLoader: unknown fields {unknown}; valid: {sorted(STEP_FIELDS)}")
+            raise KeyError(f"WindowLoader: unknown fields {unknown}; valid: {sorted(valid_fields)}")
         self.window, self.batch_size, self.seed = window, batch_size, seed
         self.fields = tuple(fields or STEP_FIELDS)
         self._shards: list[dict[str, np.ndarray]] = []
@@ -62,6 +64,10 @@ class WindowLoader:
             self.manifests.append(manifest)
             for s in manifest["shards"]:
                 arrays, meta = load_shard(p, s["name"])
+                absent = [k for k in self.fields if k not in arrays]
+                if absent:
+                    raise KeyError(f"WindowLoader: dataset '{p}' (shard {s['name']}) has no field(s) {absent} "
+                                   f"(optional fields only simulated data records: regenerate it with `dreamsteer generate`)")
                 shard_id = len(self._shards)
                 self._shards.append(arrays)
                 lengths = np.asarray(arrays["valid"]).sum(axis=1)

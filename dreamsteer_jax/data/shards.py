@@ -41,6 +41,10 @@ STEP_FIELDS: dict[str, str] = {
     "success": "bool",
     "valid": "bool",
 }
+# Written when the source knows them (simulated data); a loader that asks for one gets a clear error
+# on datasets without it. ``target_pos``: the named object's grasp point [3] (m, base frame), a
+# privileged training-only label (the policy's auxiliary localisation loss), never a model input.
+OPTIONAL_STEP_FIELDS: dict[str, str] = {"target_pos": "float32"}
 EPISODE_FIELDS: dict[str, str] = {"object_id": "int32", "episode_success": "bool"}
 EPISODE_META: tuple[str, ...] = ("instruction", "task", "kind", "object")
 
@@ -57,7 +61,7 @@ def _check_fields(arrays: Mapping[str, np.ndarray]) -> tuple[int, int]:
     if missing:
         raise KeyError(f"episode arrays: missing fields {missing}; got {sorted(arrays)}")
     n, t = arrays["valid"].shape[:2]
-    for k, dtype in STEP_FIELDS.items():
+    for k, dtype in (*STEP_FIELDS.items(), *((k, d) for k, d in OPTIONAL_STEP_FIELDS.items() if k in arrays)):
         a = arrays[k]
         if a.shape[:2] != (n, t):
             raise ValueError(f"episode field '{k}': expected leading shape {(n, t)}, got {a.shape}")
@@ -96,7 +100,7 @@ class ShardWriter:
                 raise KeyError(f"episode meta[{i}]: missing keys {absent}")
         name = f"shard_{len(self.shards):05d}"
         tmp = Path(tempfile.mkdtemp(prefix=f".{name}.", dir=self.out))
-        for k in (*STEP_FIELDS, *EPISODE_FIELDS):
+        for k in (*STEP_FIELDS, *EPISODE_FIELDS, *(k for k in OPTIONAL_STEP_FIELDS if k in arrays)):
             np.save(tmp / f"{k}.npy", np.ascontiguousarray(arrays[k]))
             self.fields[k] = {"shape": list(arrays[k].shape[1:]), "dtype": str(arrays[k].dtype)}
         (tmp / "meta.json").write_text(json.dumps(list(map(dict, meta))))
@@ -126,8 +130,10 @@ def load_shard(path: str | os.PathLike, name: str, mmap: bool = True) -> tuple[d
     """Loads one shard's arrays (memory-mapped by default) and its per-episode metadata."""
     d = Path(path) / name
     arrays = {}
-    for k in (*STEP_FIELDS, *EPISODE_FIELDS):
+    for k in (*STEP_FIELDS, *EPISODE_FIELDS, *OPTIONAL_STEP_FIELDS):
         f = d / f"{k}.npy"
+        if k in OPTIONAL_STEP_FIELDS and not f.exists():
+            continue
         if not f.exists():
             raise FileNotFoundError(f"dataset shard '{d}': missing field file {f.name}")
         try:

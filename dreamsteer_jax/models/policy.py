@@ -30,6 +30,14 @@ Context (computed once per observation): each present view -> a shared ``ConvEnc
 -> MLP; the instruction embedding -> linear. These V + 2 tokens (missing views masked out via
 ``view_mask``) are projected once into per-layer cross-attention keys/values.
 
+Auxiliary localisation (training only, ``target_loss_weight > 0``): an MLP head reads the V
+(instruction-conditioned) view features and regresses the named object's grasp point
+(``(p - TARGET_CENTER) / TARGET_SCALE``, from the privileged ``target_pos`` data field). Behaviour
+cloning alone from ~100 demos learns a policy that reaches for the average object position
+(its first chunk's displacement follows the target offset with a slope of about 0.3 of the
+expert's); the label teaches the encoder where the named object is, as pi0's pretrained
+vision-language backbone brings that knowledge. Sampling never uses the head.
+
 Action expert: the H+1 chunk tokens (linear of the noisy normalised chunk, mixed with a
 sinusoidal flow-time embedding by an MLP as in pi0, plus learned positions) go through
 ``num_layers`` blocks of bidirectional self-attention, cross-attention to the context and an
@@ -53,6 +61,7 @@ sampling integrates dx/dt = v from t = 0 (noise) to 1 with ``flow_steps`` Euler 
 from __future__ import annotations
 
 import dataclasses
+import math
 from typing import Protocol, runtime_checkable
 
 import chex
@@ -74,6 +83,8 @@ from dreamsteer_jax.models.encoders import (
 from dreamsteer_jax.types import JOINT_DIM, Observation
 
 PROPRIO_DIM = 15  # joint_pos 7 + ee_pos 3 + ee_quat 4 + gripper_width 1
+TARGET_CENTER = (0.5, 0.0, 0.05)  # m: the middle of the object workspace; grasp points are regressed
+TARGET_SCALE = 0.2  # as (p - TARGET_CENTER) / TARGET_SCALE, about unit scale
 _PROPRIO_FIELDS = (("joint_pos", 7), ("ee_pos", 3), ("ee_quat", 4), ("gripper_width", 1))
 _STD_FLOOR = 1e-6
 
@@ -113,6 +124,7 @@ class PolicyConfig:
     time_beta: tuple[float, float] = (1.5, 1.0)
     film: bool = True  # instruction-conditioned vision features
     text: text_lib.TextConfig = text_lib.PRESETS["tiny"]
+    target_loss_weight: float = 0.0  # auxiliary grasp-point regression from the views (0 = no head)
 
     def __post_init__(self):
         for name in ("image_size", "num_views", "horizon", "width", "num_heads", "mlp_ratio", "flow_steps"):
@@ -131,6 +143,8 @@ class PolicyConfig:
             )
         if min(self.time_beta) <= 0:
             raise ValueError(f"PolicyConfig.time_beta: expected positive (a, b), got {self.time_beta}")
+        if not (math.isfinite(self.target_loss_weight) and self.target_loss_weight >= 0):
+            raise ValueError(f"PolicyConfig.target_loss_weight: expected a finite value >= 0, got {self.target_loss_weight}")
 
     @property
     def chunk_shape(self) -> tuple[int, int]:
@@ -241,6 +255,7 @@ class FlowPolicyModel(nnx.Module):
         )
         self.out_norm = nnx.LayerNorm(d, rngs=rngs)
         self.out = nnx.Linear(d, JOINT_DIM, rngs=rngs)
+        self.target_head = MLP(cfg.num_views * d, d, 3, rngs=rngs) if cfg.target_loss_weight > 0 else None
         self.action_mean = Stat(jnp.zeros(cfg.chunk_shape))
         self.action_std = Stat(jnp.ones(cfg.chunk_shape))
         self.proprio_mean = Stat(jnp.zeros((PROPRIO_DIM,)))
@@ -273,17 +288,21 @@ class FlowPolicyModel(nnx.Module):
     # ----- the two halves ---------------------------------------------------------------------
     def encode(self, obs: Observation, tokens: Int[Array, "L"]) -> PolicyContext:
         """Observation + instruction -> per-layer K/V of the V + 2 context tokens."""
+        return self._encode(obs, tokens)[0]
+
+    def _encode(self, obs: Observation, tokens: Int[Array, "L"]) -> tuple[PolicyContext, Float[Array, "V D"]]:
+        """``encode`` and the view features it started from (the auxiliary head reads them)."""
         check_observation(obs, self.cfg)
         text_lib.check_tokens(tokens, self.cfg.text)
         e = self.text(tokens)
         cond = e if self.cfg.film else None
-        views = jax.vmap(lambda img: self.vision(img, cond))(obs.images) + self.view_embed[...]
+        features = jax.vmap(lambda img: self.vision(img, cond))(obs.images)
         proprio = (proprio_vector(obs) - self.proprio_mean[...]) / self.proprio_std[...]
-        ctx = jnp.concatenate([views, self.proprio_mlp(proprio)[None], self.text_proj(e)[None]])
+        ctx = jnp.concatenate([features + self.view_embed[...], self.proprio_mlp(proprio)[None], self.text_proj(e)[None]])
         ctx = self.ctx_norm(ctx)
         mask = jnp.concatenate([obs.view_mask, jnp.ones((2,), bool)])
         keys, values = self.expert.map(lambda block: block.cross_attn.kv(ctx))
-        return PolicyContext(keys=keys, values=values, mask=mask)
+        return PolicyContext(keys=keys, values=values, mask=mask), features
 
     def velocity(self, ctx: PolicyContext, x: Float[Array, "H+1 8"], t: Float[Array, ""]) -> Float[Array, "H+1 8"]:
         """The predicted flow velocity at noisy normalised chunk ``x`` and time ``t``."""
@@ -322,15 +341,32 @@ class FlowPolicyModel(nnx.Module):
         self, obs: Observation, tokens: Int[Array, "L"], chunk: Float[Array, "H+1 8"], rng: PRNGKeyArray
     ) -> Float[Array, ""]:
         """Flow-matching MSE for one example (row 0's joints excluded)."""
+        return self.bc_losses(obs, tokens, chunk, rng)["flow"]
+
+    def bc_losses(
+        self, obs: Observation, tokens: Int[Array, "L"], chunk: Float[Array, "H+1 8"], rng: PRNGKeyArray,
+        target_pos: Float[Array, "3"] | None = None,
+    ) -> dict[str, Float[Array, ""]]:
+        """One example's training losses from one encoding: ``flow`` (as ``flow_loss``) and, with
+        the auxiliary head and a ``target_pos`` label, ``target``: the MSE of the normalised
+        grasp-point regression (the caller weights it by ``cfg.target_loss_weight``)."""
         chex.assert_shape(chunk, self.cfg.chunk_shape)
+        ctx, features = self._encode(obs, tokens)
         z = self.normalize_chunk(chunk, obs.joint_pos.astype(jnp.float32))
         k_t, k_eps = jax.random.split(rng)
         t = jnp.minimum(1.0 - jax.random.beta(k_t, *self.cfg.time_beta), 0.999)
         eps = jax.random.normal(k_eps, z.shape)
         x_t = (1.0 - t) * eps + t * z
-        err = jnp.square(self.velocity(self.encode(obs, tokens), x_t, t) - (z - eps))
+        err = jnp.square(self.velocity(ctx, x_t, t) - (z - eps))
         weight = jnp.ones(z.shape).at[0, :7].set(0.0)
-        return (err * weight).sum() / weight.sum()
+        losses = {"flow": (err * weight).sum() / weight.sum()}
+        if self.target_head is not None and target_pos is not None:
+            chex.assert_shape(target_pos, (3,))
+            present = obs.view_mask.astype(features.dtype)[:, None]
+            predicted = self.target_head((features * present).reshape(-1))
+            label = (target_pos.astype(jnp.float32) - jnp.asarray(TARGET_CENTER)) / TARGET_SCALE
+            losses["target"] = jnp.mean(jnp.square(predicted - label))
+        return losses
 
 
 def check_num_samples(K) -> None:
@@ -363,6 +399,8 @@ class FlowPolicy(FunctionalModel):
 __all__ = [
     "PRESETS",
     "PROPRIO_DIM",
+    "TARGET_CENTER",
+    "TARGET_SCALE",
     "FlowPolicy",
     "FlowPolicyModel",
     "Policy",

@@ -22,6 +22,7 @@ from typing import Sequence
 
 from dreamsteer_jax.configs import Config, get_config
 from dreamsteer_jax.data.loader import WindowLoader
+from dreamsteer_jax.data.shards import STEP_FIELDS
 from dreamsteer_jax.data.prefetch import Prefetcher
 from dreamsteer_jax.models import vision as vision_lib
 from dreamsteer_jax.train import trainer
@@ -95,8 +96,9 @@ def train_component(component: str, preset: str, data: Sequence[str], out: str, 
         elif component == "policy":
             from dreamsteer_jax.train.policy_train import train_policy
 
+            labels = ("target_pos",) if cfg.policy.target_loss_weight > 0 else ()
             loader = WindowLoader(data, window=cfg.policy.horizon + 1, batch_size=tc.batch_size, seed=seed,
-                                  episode_filter=lambda m: m["kind"] == "noisy_expert")
+                                  episode_filter=lambda m: m["kind"] == "noisy_expert", fields=(*STEP_FIELDS, *labels))
             _, history = train_policy(cfg.policy, batches(loader), tc, run_dir, progress=progress, init=init)
             _move(run_dir, "model", out, "policy")
         else:

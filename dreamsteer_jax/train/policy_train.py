@@ -146,7 +146,8 @@ def policy_examples(raw: Mapping[str, np.ndarray], tokenizer: text_lib.Tokenizer
 
     Returns ``images [B,V,h,w,3]``, ``view_mask [B,V]``, ``joint_pos [B,7]``, ``ee_pos [B,3]``,
     ``ee_quat [B,4]``, ``gripper_width [B,1]`` (the observation at window step 0),
-    ``tokens int32[B,L]``, ``chunk f32[B,H+1,8]`` and ``weight f32[B]``.
+    ``tokens int32[B,L]``, ``chunk f32[B,H+1,8]`` and ``weight f32[B]``; with a ``target_pos``
+    field in the window batch also ``target_pos f32[B,3]`` (the auxiliary loss's label at step 0).
     """
     _require(raw, _OBS_FIELDS + ("joint_targets", "valid"), 2)
     if "instruction" not in raw:
@@ -162,6 +163,8 @@ def policy_examples(raw: Mapping[str, np.ndarray], tokenizer: text_lib.Tokenizer
     ex["tokens"] = tokenizer.encode_batch(list(raw["instruction"]))[0]
     ex["chunk"] = np.concatenate([row0[:, None], targets], axis=1)
     ex["weight"] = valid[:, 0].astype(np.float32)
+    if "target_pos" in raw:
+        ex["target_pos"] = np.asarray(raw["target_pos"][:, 0], np.float32)
     return ex
 
 
@@ -190,16 +193,29 @@ def action_stats(examples: list[Mapping[str, np.ndarray]]) -> dict[str, np.ndarr
 
 # ----- loss and evaluation -----------------------------------------------------------------------
 def policy_loss(model: FlowPolicyModel, batch: Mapping[str, jax.Array], rng: jax.Array) -> tuple[jax.Array, dict]:
-    """``trainer.LossFn``: weighted mean flow-matching loss over the examples."""
+    """``trainer.LossFn``: weighted mean flow-matching loss over the examples, plus
+    ``cfg.target_loss_weight`` times the auxiliary grasp-point MSE when the model has that head
+    (the examples must then carry ``target_pos``)."""
     n = batch["chunk"].shape[0]
+    aux = model.cfg.target_loss_weight > 0
+    if aux and "target_pos" not in batch:
+        raise KeyError("policy_loss: target_loss_weight > 0 needs a 'target_pos' label in the batch "
+                       "(load the data with fields including 'target_pos'; simulated datasets record it)")
+    targets = batch["target_pos"] if aux else jnp.zeros((n, 3), jnp.float32)
     per = vmap_module(
         model,
-        lambda m, obs, tok, chunk, key: m.flow_loss(obs, tok, chunk.astype(jnp.float32), key),
-        observation_of(batch), batch["tokens"], batch["chunk"], jax.random.split(rng, n),
+        lambda m, obs, tok, chunk, key, target: m.bc_losses(obs, tok, chunk.astype(jnp.float32), key,
+                                                            target if aux else None),
+        observation_of(batch), batch["tokens"], batch["chunk"], jax.random.split(rng, n), targets,
     )
     w = batch["weight"].astype(jnp.float32)
-    loss = (per * w).sum() / jnp.maximum(w.sum(), 1.0)
-    return loss, {"flow_mse": loss}
+    mean = {k: (v * w).sum() / jnp.maximum(w.sum(), 1.0) for k, v in per.items()}
+    metrics = {"flow_mse": mean["flow"]}
+    loss = mean["flow"]
+    if aux:
+        metrics["target_mse"] = mean["target"]
+        loss = loss + model.cfg.target_loss_weight * mean["target"]
+    return loss, metrics
 
 
 def chunk_error(model: FlowPolicyModel, batch: Mapping[str, jax.Array], rng: jax.Array, K: int = 1) -> jax.Array:
