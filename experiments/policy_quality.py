@@ -11,7 +11,9 @@ paper's contact metric). The policy runs unsteered (method ``policy``: its first
 
 Sample spread, from states along noisy-expert episodes of each task: the mean pairwise distance
 between the end-effector endpoints (FK of the last joint target) of the K samples, and the same
-for the gripper command; reported in ``summary.spread``.
+for the gripper command; reported in ``summary.spread``. ``summary.room_to_steer``: whether the
+policy meets the issue's condition (in distribution well above held-out, held-out clearly above
+zero), judged on the Wilson intervals by the rule written next to it.
 """
 
 from __future__ import annotations
@@ -35,6 +37,18 @@ class Args:
     batch: int = 256
     seed: int = 0
     results: str = "results"
+
+
+ROOM_TO_STEER_RULE = ("policy_train's Wilson 95% CI lies above heldout_ood's (in distribution well above "
+                      "held-out) and heldout_ood's lower bound is >= 0.02 (held-out clearly above zero)")
+
+
+def room_to_steer(overall: dict) -> bool:
+    """The issue's condition on the base policy, judged on the CIs rather than the point rates."""
+    train, held = overall.get("policy_train"), overall.get("heldout_ood")
+    if train is None or held is None:
+        return False
+    return bool(train["ci95"][0] > held["ci95"][1] and held["ci95"][0] >= 0.02)
 
 
 def sample_spread(env, system, params, tokens_table, rngs, advance, num_samples: int) -> dict[str, float]:
@@ -102,9 +116,8 @@ def main(args: Args) -> None:
         print(task, spread[task], flush=True)
     overall = {r["task"]: {"rate": r["rate"], "ci95": r["ci95"], "contact_rate": r["contact_rate"]}
                for r in rows if r["object"] == "all"}
-    summary = {"success": overall, "spread": spread,
-               "room_to_steer": bool(overall.get("policy_train", {}).get("rate", 0)
-                                     > overall.get("heldout_ood", {}).get("rate", 1) > 0)}
+    summary = {"success": overall, "spread": spread, "room_to_steer": room_to_steer(overall),
+               "room_to_steer_rule": ROOM_TO_STEER_RULE}
     meta = run_meta("policy_quality", args.preset, args.seed, time.time() - t0, config=dataclasses.asdict(args))
     write_results("policy_quality", rows, summary, meta, args.results,
                   columns=["task", "object", "trials", "successes", "rate", "ci95", "contacts", "contact_rate"])
