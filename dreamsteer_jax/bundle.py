@@ -65,10 +65,16 @@ def write_manifest(out: str | os.PathLike, cfg: Config, components=COMPONENTS, e
     return write_json_atomic(out / "bundle.json", manifest)
 
 
-def read_manifest(path: str | os.PathLike, cfg: Config) -> dict:
+CONFIG_PART = {"tokenizer": "vision", "world_model": "world_model", "policy": "policy", "value": "value"}
+
+
+def read_manifest(path: str | os.PathLike, cfg: Config, components: tuple[str, ...] | list[str] = COMPONENTS) -> dict:
+    """The bundle's manifest, after checking that the config of each of ``components`` (default:
+    all) matches ``cfg``'s; the others may differ (a bundle whose policy is being retrained with
+    a changed policy config can still lend its tokenizer, world model and value)."""
     manifest = read_versioned_json(path, "bundle.json", FORMAT_VERSION, "checkpoint bundle")
     want = json.loads(json.dumps(cfg.to_dict()))
-    for part in ("vision", "world_model", "policy", "value"):
+    for part in (CONFIG_PART[c] for c in components):
         diff = _first_difference(manifest["config"].get(part), want[part], f"config.{part}")
         if diff:
             raise ValueError(f"checkpoint bundle '{path}' does not match preset {cfg.name!r}: {diff}")
@@ -94,7 +100,7 @@ MODULES = {"tokenizer": vision_lib.ConvTokenizerNet, "world_model": wm_lib.World
 
 
 def _component_cfg(cfg: Config, component: str):
-    return {"tokenizer": cfg.vision, "world_model": cfg.world_model, "policy": cfg.policy, "value": cfg.value}[component]
+    return getattr(cfg, CONFIG_PART[component])
 
 
 def load_component(path: str | os.PathLike, cfg: Config, component: str, stored_dtype: str | None = None
@@ -102,7 +108,7 @@ def load_component(path: str | os.PathLike, cfg: Config, component: str, stored_
     """One trained module of a bundle, as float32 (bundles may store parameters in bfloat16).
     ``stored_dtype``: the bundle's ``param_dtype``; None reads it from the manifest."""
     if stored_dtype is None:
-        stored_dtype = read_manifest(path, cfg).get("param_dtype", "float32")
+        stored_dtype = read_manifest(path, cfg, (component,)).get("param_dtype", "float32")
     cls, ccfg = MODULES[component], _component_cfg(cfg, component)
     template = _cast_params(nnx.eval_shape(lambda: cls(ccfg, rngs=nnx.Rngs(0))), jnp.dtype(stored_dtype))
     return _cast_params(checkpoint.load_model(template, str(Path(path) / component)), jnp.float32)

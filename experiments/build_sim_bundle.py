@@ -103,7 +103,8 @@ def main(args: Args) -> None:
     # components not trained here come from the base bundle, before training: value and world
     # model train on the (possibly copied) tokenizer's latents
     copied = [COMPONENT_DIRS[c] for c in TRAIN_SHARE if c not in args.components]
-    base_manifest = read_manifest(args.base, get_config(args.preset)) if args.base is not None else {}
+    lent = copied + ([COMPONENT_DIRS[c] for c in args.components] if args.warm_start else [])
+    base_manifest = read_manifest(args.base, get_config(args.preset), lent) if args.base is not None else {}
     _copy_components(args.base, out, args.preset, copied, base_manifest.get("param_dtype", "float32"))
     steps = {"tokenizer": args.tokenizer_steps, "policy": args.policy_steps, "value": args.value_steps,
              "world-model": args.world_model_steps}

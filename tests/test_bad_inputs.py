@@ -447,6 +447,20 @@ def test_bundle_of_another_preset_is_refused_naming_the_field(bundle_dir):
         bundle_lib.load_bundle(bundle_dir, "sim")
 
 
+def test_bundle_lends_the_components_whose_config_still_matches(bundle_dir, tmp_path):
+    path = copy_tree(bundle_dir, tmp_path / "b")
+    manifest = json.loads((path / "bundle.json").read_text())
+    manifest["config"]["policy"]["width"] += 2  # the policy was trained with another policy config
+    (path / "bundle.json").write_text(json.dumps(manifest))
+    cfg = get_config("tiny")
+    with pytest.raises(ValueError, match=r"config.policy.width: bundle has 66, preset has 64"):
+        bundle_lib.read_manifest(path, cfg)
+    assert bundle_lib.read_manifest(path, cfg, ("tokenizer", "world_model", "value"))["preset"] == "tiny"
+    bundle_lib.load_component(path, cfg, "value")  # still loads
+    with pytest.raises(ValueError, match=r"config.policy.width"):
+        bundle_lib.load_component(path, cfg, "policy")
+
+
 def test_bundle_manifest_corrupt_or_wrong_version(bundle_dir, tmp_path):
     path = copy_tree(bundle_dir, tmp_path / "b")
     (path / "bundle.json").write_text('{"format_version": 1, "preset": "ti')
