@@ -15,6 +15,7 @@ Bundled checkpoints ship inside the package under ``dreamsteer_jax/checkpoints/<
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
 from pathlib import Path
@@ -43,18 +44,36 @@ def bundled_path(preset: str) -> Path:
     return BUNDLED_DIR / preset
 
 
-def _first_difference(a: Any, b: Any, path: str = "config") -> str | None:
-    if isinstance(a, dict) and isinstance(b, dict):
-        for k in sorted(set(a) | set(b)):
-            if k not in a or k not in b:
-                return f"{path}.{k} (present in only one)"
-            d = _first_difference(a[k], b[k], f"{path}.{k}")
+def _field_default(field: dataclasses.Field) -> Any:
+    if field.default is not dataclasses.MISSING:
+        return field.default
+    if field.default_factory is not dataclasses.MISSING:
+        return field.default_factory()
+    return dataclasses.MISSING
+
+
+def _first_difference(stored: Any, current: Any, path: str = "config") -> str | None:
+    """The first config field where a bundle's stored config (JSON) and the current one (a config
+    dataclass) differ. A field the bundle does not record was added to the code after the bundle
+    was written: it matches when the current value is that field's default (the behaviour the
+    bundle was trained with)."""
+    if dataclasses.is_dataclass(current) and isinstance(stored, dict):
+        fields = {f.name: f for f in dataclasses.fields(current)}
+        extra = sorted(set(stored) - set(fields))
+        if extra:
+            return f"{path}.{extra[0]} (in the bundle only)"
+        for name, field in sorted(fields.items()):
+            value = getattr(current, name)
+            if name not in stored:
+                if value == _field_default(field):
+                    continue
+                return f"{path}.{name}: the bundle predates this field, the preset sets {value!r}"
+            d = _first_difference(stored[name], value, f"{path}.{name}")
             if d:
                 return d
         return None
-    if isinstance(a, (list, tuple)) and isinstance(b, (list, tuple)):
-        a, b = list(a), list(b)
-    return None if a == b else f"{path}: bundle has {a!r}, preset has {b!r}"
+    current = json.loads(json.dumps(current))  # tuples -> lists, as stored
+    return None if stored == current else f"{path}: bundle has {stored!r}, preset has {current!r}"
 
 
 def write_manifest(out: str | os.PathLike, cfg: Config, components=COMPONENTS, extra: dict | None = None) -> Path:
@@ -73,9 +92,8 @@ def read_manifest(path: str | os.PathLike, cfg: Config, components: tuple[str, .
     all) matches ``cfg``'s; the others may differ (a bundle whose policy is being retrained with
     a changed policy config can still lend its tokenizer, world model and value)."""
     manifest = read_versioned_json(path, "bundle.json", FORMAT_VERSION, "checkpoint bundle")
-    want = json.loads(json.dumps(cfg.to_dict()))
     for part in (CONFIG_PART[c] for c in components):
-        diff = _first_difference(manifest["config"].get(part), want[part], f"config.{part}")
+        diff = _first_difference(manifest["config"].get(part), getattr(cfg, part), f"config.{part}")
         if diff:
             raise ValueError(f"checkpoint bundle '{path}' does not match preset {cfg.name!r}: {diff}")
     return manifest

@@ -14,6 +14,13 @@ samples K chunks from the policy at each chunk's start observation and compares:
   joint_error_rad    mean |sample - demo| over the H target rows and 7 joints
   demo_joint_motion_rad  mean |demo[t] - demo[0]| over the same rows
   gripper_error      mean |sample - demo| of the gripper command (in [0, 1])
+  target_response_slope  on approach windows (gripper open, target >= 5 cm away in xy): the
+                     least-squares slope of the chunk's xy displacement (mean of the K samples'
+                     end points) on the xy offset from the end effector to the target's grasp
+                     point, both axes pooled; demo_target_response_slope the same for the demo
+                     chunks. A policy that reaches for the average object position instead of
+                     the one in its images has a slope far below the demos' (needs the dataset's
+                     ``target_pos`` field; left out for data without it)
 ``--data DIR`` evaluates on an existing dataset instead (e.g. the policy's training data: small
 error there but large on fresh episodes = overfitting; large on both = underfitting).
 Writes results/policy_fit.json (+ .md).
@@ -52,6 +59,7 @@ def main(args: Args) -> None:
     from dreamsteer_jax.bundle import load_bundle
     from dreamsteer_jax.data.generate import generate_dataset
     from dreamsteer_jax.data.loader import WindowLoader
+    from dreamsteer_jax.data.shards import STEP_FIELDS, read_manifest
     from dreamsteer_jax.eval.report import run_meta, write_results
     from dreamsteer_jax.models import text as text_lib
     from dreamsteer_jax.sim import kinematics as kin
@@ -64,7 +72,9 @@ def main(args: Args) -> None:
         if args.data is None:
             generate_dataset("noisy_expert", args.task, args.episodes, data, preset=args.preset, seed=args.seed,
                              batch=args.episodes)
-        raw = WindowLoader([data], window=h + 1, batch_size=args.windows, seed=args.seed).batch(0)
+        labelled = "target_pos" in read_manifest(data)["fields"]
+        fields = (*STEP_FIELDS, "target_pos") if labelled else None
+        raw = WindowLoader([data], window=h + 1, batch_size=args.windows, seed=args.seed, fields=fields).batch(0)
     ex = pt.policy_examples(raw, text_lib.Tokenizer.from_config(cfg.policy.text), h)
     keep = ex["weight"] > 0
     obs = pt.observation_of({k: jnp.asarray(v) for k, v in ex.items()})
@@ -84,12 +94,30 @@ def main(args: Args) -> None:
         "demo_joint_motion_rad": float(np.abs(demo[:, 1:, :7] - demo[:, :1, :7]).mean()),
         "gripper_error": float(np.abs(chunks[:, :, 1:, 7] - demo[:, None, 1:, 7]).mean()),
     }
-    rows = [{"metric": k, "value": v, "n": int(keep.sum())} for k, v in figures.items()]
+    counts = {k: int(keep.sum()) for k in figures}
+    if labelled:
+        offset = (ex["target_pos"][keep] - start_demo)[:, :2]
+        approach = (demo[:, 0, 7] < 0.5) & (np.linalg.norm(offset, axis=-1) >= 0.05)
+        for name, end in (("target_response_slope", end_sample.mean(1)), ("demo_target_response_slope", end_demo)):
+            moved = (end - start_demo)[approach, :2]
+            figures[name] = _pooled_slope(offset[approach], moved)
+            counts[name] = int(approach.sum())
+    rows = [{"metric": k, "value": v, "n": counts[k]} for k, v in figures.items()]
     for r in rows:
         print(r, flush=True)
     write_results("policy_fit", rows, figures,
                   run_meta("policy_fit", args.preset, args.seed, time.time() - t0, config=dataclasses.asdict(args)),
                   args.results, columns=["metric", "value", "n"])
+
+
+def _pooled_slope(x, y) -> float:
+    """Least-squares slope of y on x [N, 2] with one intercept per axis, both axes pooled."""
+    import numpy as np
+
+    if len(x) < 2:
+        return float("nan")
+    xc, yc = x - x.mean(0), y - y.mean(0)
+    return float((xc * yc).sum() / max((xc * xc).sum(), 1e-12))
 
 
 if __name__ == "__main__":

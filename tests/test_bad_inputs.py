@@ -461,6 +461,19 @@ def test_bundle_lends_the_components_whose_config_still_matches(bundle_dir, tmp_
         bundle_lib.load_component(path, cfg, "policy")
 
 
+def test_bundle_written_before_a_config_field_existed_matches_its_default(bundle_dir, tmp_path):
+    path = copy_tree(bundle_dir, tmp_path / "old")
+    manifest = json.loads((path / "bundle.json").read_text())
+    del manifest["config"]["policy"]["target_loss_weight"]  # as in bundles older than that field
+    (path / "bundle.json").write_text(json.dumps(manifest))
+    cfg = get_config("tiny")
+    bundle_lib.load_bundle(path, "tiny")
+    changed = dataclasses.replace(cfg, policy=dataclasses.replace(cfg.policy, target_loss_weight=1.0))
+    with pytest.raises(ValueError, match=r"config.policy.target_loss_weight: the bundle predates this field, "
+                                         r"the preset sets 1.0"):
+        bundle_lib.read_manifest(path, changed)
+
+
 def test_bundle_manifest_corrupt_or_wrong_version(bundle_dir, tmp_path):
     path = copy_tree(bundle_dir, tmp_path / "b")
     (path / "bundle.json").write_text('{"format_version": 1, "preset": "ti')
