@@ -1,4 +1,4 @@
-"""The speed benchmarks, CPU-sized: they run end to end on the tiny preset, write results files of
+"""The speed benchmarks (and the encoder localisation diagnostic), CPU-sized: they run end to end on the tiny preset, write results files of
 the shared shape, and their variants agree numerically (no timing assertions)."""
 
 from __future__ import annotations
@@ -130,3 +130,15 @@ def test_latency_runs(tmp_path, monkeypatch):
     assert set(data["summary"]["episodes_per_s"]) == {"2", "3"}
     with pytest.raises(ValueError, match="stages"):
         lat.main(lat.Args(preset="tiny", stages=("warp_drive",), envs=(), results=str(tmp_path)))
+
+
+def test_encoder_localization_runs_and_reports_the_heldout_error(tmp_path):
+    el = load_script("experiments/encoder_localization.py")
+    el.main(el.Args(preset="tiny", scenes=80, holdout=16, steps=4, batch=8, eval_every=2, results=str(tmp_path)))
+    data = json.loads((tmp_path / "encoder_localization.json").read_text())
+    assert [r["step"] for r in data["rows"]] == [2, 4] and (tmp_path / "encoder_localization.md").exists()
+    final = data["summary"]["final"]
+    assert final["train_scenes"] == 64 and np.isfinite(final["heldout_xy_error_m"])
+    assert final["mean_position_error_m"] > 0
+    with pytest.raises(ValueError, match="holdout: expected in"):
+        el.main(el.Args(preset="tiny", scenes=8, holdout=8, results=str(tmp_path)))
