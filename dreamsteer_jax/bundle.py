@@ -186,8 +186,6 @@ def load_bundle_or_random(path: str | os.PathLike | None, preset: str) -> tuple[
     return random_bundle(preset)
 
 
-
-
 def save_random_bundle(out: str | os.PathLike, preset: str, seed: int = 0) -> Path:
     """Writes randomly initialised models of ``preset`` as a bundle folder at ``out`` (smoke runs
     and tests of the ``--checkpoints`` path, e.g. ``dreamsteer eval --preset tiny``)."""

@@ -32,11 +32,13 @@ Context (computed once per observation): each present view -> a shared ``ConvEnc
 
 Auxiliary localisation (training only, ``target_loss_weight > 0``): an MLP head reads the V
 (instruction-conditioned) view features and regresses the named object's grasp point
-(``(p - TARGET_CENTER) / TARGET_SCALE``, from the privileged ``target_pos`` data field). Behaviour
-cloning alone from ~100 demos learns a policy that reaches for the average object position
-(its first chunk's displacement follows the target offset with a slope of about 0.3 of the
-expert's); the label teaches the encoder where the named object is, as pi0's pretrained
-vision-language backbone brings that knowledge. Sampling never uses the head.
+(``(p - TARGET_CENTER) / TARGET_SCALE``, from the privileged ``target_pos`` data field), meant to
+teach the encoder where the named object is, as pi0's pretrained vision-language backbone brings
+that knowledge. Sampling never uses the head. Why: behaviour cloning from 128 demos learns a
+policy that reaches mostly for the average object position (``experiments/policy_fit.py``'s
+``target_response_slope``: 0.26 against the demos' 1.02). Measured so far it does not fix that
+at 128 demos (slope 0.43, the head itself no better than the mean position), since 128 demos
+hold only 128 object placements (``experiments/encoder_localization.py``); off in the presets.
 
 Action expert: the H+1 chunk tokens (linear of the noisy normalised chunk, mixed with a
 sinusoidal flow-time embedding by an MLP as in pi0, plus learned positions) go through

@@ -22,8 +22,8 @@ from typing import Sequence
 
 from dreamsteer_jax.configs import Config, get_config
 from dreamsteer_jax.data.loader import WindowLoader
-from dreamsteer_jax.data.shards import STEP_FIELDS
 from dreamsteer_jax.data.prefetch import Prefetcher
+from dreamsteer_jax.data.shards import STEP_FIELDS
 from dreamsteer_jax.models import vision as vision_lib
 from dreamsteer_jax.train import trainer
 
