@@ -62,8 +62,8 @@ def main(args: Args) -> None:
     render = jax.jit(jax.vmap(scene))
     keys = jax.random.split(jax.random.key(args.seed), args.scenes)
     parts = [jax.device_get(render(keys[i:i + 64])) for i in range(0, args.scenes, 64)]  # MJX resets: 64 at a time
-    images = np.concatenate([p[0] for p in parts])[: args.scenes]
-    xy = np.concatenate([p[1] for p in parts])[: args.scenes]
+    images = np.concatenate([p[0] for p in parts])
+    xy = np.concatenate([p[1] for p in parts])
     n_train = args.scenes - args.holdout
     center, scale = xy[:n_train].mean(0), xy[:n_train].std(0)
     labels = (xy - center) / scale

@@ -112,8 +112,6 @@ def main(args: Args) -> None:
 
 def _pooled_slope(x, y) -> float:
     """Least-squares slope of y on x [N, 2] with one intercept per axis, both axes pooled."""
-    import numpy as np
-
     if len(x) < 2:
         return float("nan")
     xc, yc = x - x.mean(0), y - y.mean(0)

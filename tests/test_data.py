@@ -136,3 +136,20 @@ def test_prefetcher_returns_the_same_batches_in_any_order():
     assert set(calls) >= set(order)
     with pytest.raises(ValueError, match="workers"):
         Prefetcher(get_batch, workers=0)
+
+
+def test_generated_sim_data_records_the_target_grasp_point(tmp_path):
+    import jax
+
+    from dreamsteer_jax.data.generate import generate_dataset
+    from dreamsteer_jax.data.shards import STEP_FIELDS
+    from dreamsteer_jax.sim.env import make_env
+
+    m = generate_dataset("noisy_expert", "policy_train", 2, str(tmp_path / "g"), preset="tiny", seed=3, batch=2,
+                         progress=False)
+    assert m["fields"]["target_pos"] == {"shape": [m["fields"]["valid"]["shape"][0], 3], "dtype": "float32"}
+    loader = WindowLoader(tmp_path / "g", window=1, batch_size=1, fields=(*STEP_FIELDS, "target_pos"))
+    first = loader.episode(0)["target_pos"][0]
+    env = make_env("policy_train", "tiny")
+    reset = env.reset(jax.random.split(jax.random.key(3), 2)[0])  # the episode's key, as generate splits it
+    np.testing.assert_allclose(first, np.asarray(env.privileged(reset).grasp_point), atol=1e-5)

@@ -22,7 +22,7 @@ import jax.numpy as jnp
 import numpy as np
 from tqdm.auto import tqdm
 
-from dreamsteer_jax.data.shards import ShardWriter, read_manifest
+from dreamsteer_jax.data.shards import OPTIONAL_STEP_FIELDS, STEP_FIELDS, ShardWriter, read_manifest
 from dreamsteer_jax.sim import expert as expert_lib
 from dreamsteer_jax.sim.env import Env, make_env
 
@@ -100,8 +100,7 @@ def generate_dataset(kind: str | Sequence[str], task: str, episodes: int, out: s
         n = min(batch, episodes - start)
         rec = jax.device_get(record(keys[idx], jnp.asarray(kind_of[idx], jnp.int32)))
         rec = {k: np.asarray(v)[:n] for k, v in rec.items()}
-        arrays = {k: rec[k] for k in ("images", "view_mask", "joint_pos", "ee_pos", "ee_quat", "gripper_width",
-                                      "actions", "joint_targets", "progress", "success", "valid", "target_pos")}
+        arrays = {k: rec[k] for k in (*STEP_FIELDS, *OPTIONAL_STEP_FIELDS)}
         arrays = {k: v.astype(np.float32) if v.dtype == np.float64 else v for k, v in arrays.items()}
         arrays["object_id"] = rec["object_id"]
         arrays["episode_success"] = rec["episode_success"].astype(bool)

@@ -201,12 +201,11 @@ def policy_loss(model: FlowPolicyModel, batch: Mapping[str, jax.Array], rng: jax
     if aux and "target_pos" not in batch:
         raise KeyError("policy_loss: target_loss_weight > 0 needs a 'target_pos' label in the batch "
                        "(load the data with fields including 'target_pos'; simulated datasets record it)")
-    targets = batch["target_pos"] if aux else jnp.zeros((n, 3), jnp.float32)
+    labels = (batch["target_pos"],) if aux else ()
     per = vmap_module(
         model,
-        lambda m, obs, tok, chunk, key, target: m.bc_losses(obs, tok, chunk.astype(jnp.float32), key,
-                                                            target if aux else None),
-        observation_of(batch), batch["tokens"], batch["chunk"], jax.random.split(rng, n), targets,
+        lambda m, obs, tok, chunk, key, *target: m.bc_losses(obs, tok, chunk.astype(jnp.float32), key, *target),
+        observation_of(batch), batch["tokens"], batch["chunk"], jax.random.split(rng, n), *labels,
     )
     w = batch["weight"].astype(jnp.float32)
     mean = {k: (v * w).sum() / jnp.maximum(w.sum(), 1.0) for k, v in per.items()}
