@@ -35,6 +35,6 @@ stage steer_latency "${T_STEER:-260}" python3 benchmarks/steer_latency.py --pres
 stage latency "${T_LATENCY:-90}" python3 experiments/latency.py --preset "${LAT_PRESET:-sim}" --envs ${LAT_ENVS:-64 256 1024} \
   --episode-length "${LAT_EPISODE_LENGTH:-20}" --results "$R" ${EXTRA_LATENCY:-}
 stage wm_train_throughput "${T_TRAIN:-70}" python3 benchmarks/wm_train_throughput.py --preset "${TRAIN_PRESET:-paper}" \
-  --batch "${TRAIN_BATCH:-4}" --results "$R" ${EXTRA_TRAIN:-}
+  --batch "${TRAIN_BATCH:-2}" --results "$R" ${EXTRA_TRAIN:-}
 say "done; files in $R:"
 ls -la "$R" | tee -a "$LOG"

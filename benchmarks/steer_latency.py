@@ -145,7 +145,8 @@ def run_views(args: Args, views: int, save=lambda rows, info: None) -> tuple[lis
 
     rows, outs = [], {}
     ref = None
-    info = {"views": views, "tokens_per_frame": cfg.num_tokens, "floor_ms": floor_ms, "attention": args.attention,
+    info = {"views": views, "tokens_per_frame": cfg.num_tokens, "params": wm.param_count(cfg), "floor_ms": floor_ms,
+            "attention": args.attention,
             "gflop": {k: v / 1e9 for k, v in flops.items()}, "hlo_cached": hlo_stats(hlo)}
     print(f"cached HLO: {info['hlo_cached']}", flush=True)
     for variant in args.variants:  # in the order given (gpu_bench puts the slow recompute last)

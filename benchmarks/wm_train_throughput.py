@@ -1,6 +1,6 @@
 """World-model training throughput at the paper's scale (random latents, one GPU).
 
-    python benchmarks/wm_train_throughput.py                    # GPU: paper preset, batch 4
+    python benchmarks/wm_train_throughput.py                    # GPU: paper preset, batch 2
     python benchmarks/wm_train_throughput.py --preset tiny --batch 2 --warmup 1 --steps 2   # CPU smoke
 
 One teacher-forcing update (the trainer's recipe: float32 master weights cast to bf16 for the
@@ -10,10 +10,12 @@ The frozen visual encoder is not part of this measurement (the world model train
 ``warmup`` untimed steps, then ``steps`` timed steps (each ended by ``block_until_ready``;
 throughput from the median). Visual tokens/s per GPU = batch * window * V * P / step time; MFU = analytic FLOPs
 (``world_model.train_flops``: 3 x forward) / step time / ``peak_tflops``.
+A second row times the forward pass alone (the same teacher-forcing loss, no gradient) on the same
+batch: the paper preset's "one forward" time. The summary records the parameter count.
 Writes results/wm_train_throughput.json (+ .md).
 
-Memory (an estimate, not measured): activations ~ 8 GB per 16-frame 3-view window at D=1536, no remat (with
-cuDNN attention, which keeps no attention matrix); batch 4 leaves room on a 78 GB card.
+Memory (measured on an H100, session 7): batch 4 asked cuDNN for 108 GiB and failed (no remat), so the
+default is batch 2; peak memory is recorded in the row where the backend reports it.
 """
 
 from __future__ import annotations
@@ -28,7 +30,7 @@ import tyro
 @dataclasses.dataclass(frozen=True)
 class Args:
     preset: str = "paper"
-    batch: int = 4
+    batch: int = 2
     window: int | None = None  # frames per training window (default: the preset's wm_window)
     views: int | None = None  # default: the preset's num_views
     warmup: int = 20
@@ -111,15 +113,14 @@ def main(args: Args) -> None:
     params, opt_state = new_params, new_opt
     compile_s = time.perf_counter() - t0
     print(f"first step (compile) {compile_s:.1f} s, loss {float(loss):.4f}", flush=True)
-    for _ in range(max(args.warmup - 1, 0)):
-        params, opt_state, loss = update(params, opt_state, batch)
-    loss.block_until_ready()
-    times = []
-    for _ in range(args.steps):
-        t0 = time.perf_counter()
-        params, opt_state, loss = update(params, opt_state, batch)
-        loss.block_until_ready()
-        times.append(time.perf_counter() - t0)
+    state = {"params": params, "opt": opt_state}
+
+    def train_step():
+        state["params"], state["opt"], out = update(state["params"], state["opt"], batch)
+        return out
+
+    times = _timed(train_step, args.warmup - 1, args.steps)
+    loss = train_step()
     step_s = float(np.median(times))
     tokens = args.batch * window * cfg.num_tokens
     flops = wm.train_flops(cfg, args.batch, window)
@@ -138,14 +139,43 @@ def main(args: Args) -> None:
     print(f"step {1000 * step_s:.1f} ms, {tokens / step_s:,.0f} visual tokens/s, {tflops:.1f} TFLOP/s, "
           f"MFU {row['mfu_pct']:.1f}% of {args.peak_tflops:.0f}" + (f", peak memory {mem['peak_gib']:.1f} GiB" if mem else ""),
           flush=True)
-    summary = {"visual_tokens_per_s_per_gpu": tokens / step_s, "mfu_pct": row["mfu_pct"], "peak_tflops": args.peak_tflops,
+    forward = jax.jit(loss_fn)
+    t0 = time.perf_counter()
+    forward(state["params"], batch).block_until_ready()
+    fwd_compile_s = time.perf_counter() - t0
+    fwd_times = _timed(lambda: forward(state["params"], batch), args.warmup - 1, args.steps)
+    fwd_s = float(np.median(fwd_times))
+    fwd_tflops = flops / 3 / fwd_s / 1e12
+    rows = [row, {"variant": "forward", "batch": args.batch, "window": window, "views": cfg.num_views,
+                  "median_ms": 1000.0 * fwd_s, "p90_ms": 1000.0 * float(np.percentile(fwd_times, 90)),
+                  "calls": args.steps, "mean_ms": 1000.0 * float(np.mean(fwd_times)),
+                  "visual_tokens_per_s": tokens / fwd_s, "tflops": fwd_tflops,
+                  "mfu_pct": 100.0 * fwd_tflops / args.peak_tflops, "gflop_per_step": flops / 3 / 1e9,
+                  "compile_s": fwd_compile_s}]
+    print(f"forward only {1000 * fwd_s:.1f} ms, {fwd_tflops:.1f} TFLOP/s", flush=True)
+    summary = {"params": n_params, "forward_ms": 1000.0 * fwd_s,
+               "visual_tokens_per_s_per_gpu": tokens / step_s, "mfu_pct": row["mfu_pct"], "peak_tflops": args.peak_tflops,
                "flops": "analytic: world_model.train_flops (3 x forward, useful attention keys only)",
                "note": "per-step wall times, each ended by block_until_ready; throughput from the median step"}
-    write_results("wm_train_throughput", [row], summary,
+    write_results("wm_train_throughput", rows, summary,
                   run_meta("wm_train_throughput", args.preset, args.seed, time.time() - t_start,
                            config=dataclasses.asdict(args)),
                   args.results, columns=["variant", "batch", "window", "views", "median_ms", "visual_tokens_per_s",
                                          "tflops", "mfu_pct", "compile_s"])
+
+
+def _timed(fn, warmup: int, calls: int) -> list[float]:
+    """Wall seconds of ``calls`` calls of ``fn`` (each ended by ``block_until_ready``) after ``warmup`` untimed ones."""
+    import jax
+
+    for _ in range(max(warmup, 0)):
+        jax.block_until_ready(fn())
+    times = []
+    for _ in range(calls):
+        t0 = time.perf_counter()
+        jax.block_until_ready(fn())
+        times.append(time.perf_counter() - t0)
+    return times
 
 
 if __name__ == "__main__":

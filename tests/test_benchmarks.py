@@ -98,8 +98,11 @@ def test_torch_port_matches_jax():
 def test_wm_train_throughput_runs(tmp_path):
     tt = load_script("benchmarks/wm_train_throughput.py")
     tt.main(tt.Args(preset="tiny", batch=1, window=3, warmup=1, steps=2, results=str(tmp_path)))
-    (row,) = read(tmp_path, "wm_train_throughput")["rows"]
-    assert row["visual_tokens_per_s"] > 0 and np.isfinite(row["final_loss"]) and row["calls"] == 2
+    res = read(tmp_path, "wm_train_throughput")
+    train, forward = res["rows"]
+    assert train["visual_tokens_per_s"] > 0 and np.isfinite(train["final_loss"]) and train["calls"] == 2
+    assert forward["variant"] == "forward" and forward["median_ms"] > 0 and forward["calls"] == 2
+    assert res["summary"]["params"] > 0
 
 
 def test_latency_runs(tmp_path, monkeypatch):
