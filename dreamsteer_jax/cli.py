@@ -44,12 +44,14 @@ def expert(task: str = "policy_train", episodes: int = 64, seed: int = 0, preset
 
 
 def generate(kind: Kind = "expert", split: str = "policy_train", episodes: int = 64, out: str = "data_out/expert",
-             preset: Preset = "tiny", seed: int = 0, batch: int = 64, objects: Optional[str] = None) -> None:
-    """Runs batched MJX episodes of a data policy and writes a sharded dataset to ``out``."""
+             preset: Preset = "tiny", seed: int = 0, batch: int = 64, objects: Optional[str] = None,
+             steps: Optional[int] = None) -> None:
+    """Runs batched MJX episodes of a data policy and writes a sharded dataset to ``out``
+    (``steps``: control steps per episode; default the preset's episode length)."""
     from dreamsteer_jax.data.generate import generate_dataset
 
     manifest = generate_dataset(kind=kind, task=split, episodes=episodes, out=out, preset=preset, seed=seed,
-                                batch=batch, objects=objects)
+                                batch=batch, objects=objects, steps=steps)
     print(f"wrote {manifest['episodes']} episodes in {len(manifest['shards'])} shards to {out}")
 
 

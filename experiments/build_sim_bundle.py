@@ -35,6 +35,12 @@ class Args:
     preset: str = "sim"
     seed: int = 0
     policy_episodes: int = 384
+    # control steps recorded per policy demonstration (None: the preset's episode length; the
+    # expert succeeds in about 45 steps, so 64 keeps every success and costs about half the simulation)
+    policy_episode_steps: int | None = None
+    # an existing policy dataset (`dreamsteer generate --kind noisy_expert ...`) to train on instead
+    # of generating ``policy_episodes`` new ones
+    policy_data: str | None = None
     world_episodes: int = 256  # per data kind
     gen_batch: int = 128
     tokenizer_steps: int | None = None  # None: the preset's schedule
@@ -68,6 +74,7 @@ def main(args: Args) -> None:
     from dreamsteer_jax.bundle import compact_bundle, read_manifest
     from dreamsteer_jax.configs import get_config
     from dreamsteer_jax.data.generate import generate_dataset
+    from dreamsteer_jax.data.shards import read_manifest as read_data_manifest
     from dreamsteer_jax.eval.report import run_meta, write_results
     from dreamsteer_jax.train.entry import COMPONENT_DIRS, finalize_bundle, train_component
 
@@ -88,14 +95,19 @@ def main(args: Args) -> None:
     dirs = {}
     for i, (kind, task, n, role) in enumerate(specs):
         t0 = time.time()
-        d = data / f"{role}_{task}"
-        if d.exists():
-            shutil.rmtree(d)
-        m = generate_dataset(kind, task, n, str(d), preset=args.preset, seed=args.seed * 100 + i,
-                             batch=args.gen_batch)
+        if role == "policy" and args.policy_data is not None:
+            d, m = Path(args.policy_data), read_data_manifest(args.policy_data)
+            stage = f"reuse {args.policy_data}"
+        else:
+            d = data / f"{role}_{task}"
+            if d.exists():
+                shutil.rmtree(d)
+            m = generate_dataset(kind, task, n, str(d), preset=args.preset, seed=args.seed * 100 + i,
+                                 batch=args.gen_batch, steps=args.policy_episode_steps if role == "policy" else None)
+            stage = f"generate {'+'.join(kind)}/{task}"
         dirs.setdefault(role, []).append(str(d))
         succ = _episode_success_rate(str(d))
-        rows.append({"stage": f"generate {'+'.join(kind)}/{task}", "episodes": m["episodes"], "success_rate": succ,
+        rows.append({"stage": stage, "episodes": m["episodes"], "success_rate": succ,
                      "wall_s": time.time() - t0})
         print(rows[-1], flush=True)
     world = dirs.get("world", []) + dirs["policy"]

@@ -146,7 +146,8 @@ def test_generated_sim_data_records_the_target_grasp_point(tmp_path):
     from dreamsteer_jax.sim.env import make_env
 
     m = generate_dataset("noisy_expert", "policy_train", 2, str(tmp_path / "g"), preset="tiny", seed=3, batch=2,
-                         progress=False)
+                         progress=False, steps=6)
+    assert m["fields"]["valid"]["shape"] == [6] and m["config"]["steps"] == 6  # episodes cut to the steps asked
     assert m["fields"]["target_pos"] == {"shape": [m["fields"]["valid"]["shape"][0], 3], "dtype": "float32"}
     loader = WindowLoader(tmp_path / "g", window=1, batch_size=1, fields=(*STEP_FIELDS, "target_pos"))
     first = loader.episode(0)["target_pos"][0]

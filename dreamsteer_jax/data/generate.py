@@ -77,21 +77,27 @@ def _act(env, policy, noise, state, rng):
 
 def generate_dataset(kind: str | Sequence[str], task: str, episodes: int, out: str, preset: str = "tiny",
                      seed: int = 0, batch: int = 64, objects: str | None = None, noise_scale: float = 1.0,
-                     progress: bool = True) -> dict[str, Any]:
+                     progress: bool = True, steps: int | None = None) -> dict[str, Any]:
     """Runs ``episodes`` episodes in batches of ``batch`` environments and writes one shard per batch.
 
-    ``kind``: one data kind or several; episode i uses ``kinds[i % len(kinds)]`` (one compile)."""
+    ``kind``: one data kind or several; episode i uses ``kinds[i % len(kinds)]`` (one compile).
+    ``steps``: control steps recorded per episode (default: the preset's episode length). Expert
+    pick-and-place succeeds in about 45 steps, so demonstrations need far fewer than the 120 steps
+    an evaluation episode allows; fewer steps cost proportionally less simulation."""
     kinds = [kind] if isinstance(kind, str) else list(kind)
     from dreamsteer_jax.sim.catalogue import load_catalogue
 
     if episodes < 1 or batch < 1:
         raise ValueError(f"generate: episodes and batch must be >= 1, got {episodes} and {batch}")
+    if steps is not None and steps < 2:
+        raise ValueError(f"generate: steps must be >= 2 (or None for the episode length), got {steps}")
     env = make_env(task, preset, load_catalogue(objects) if objects else None)
-    record = jax.jit(jax.vmap(make_recorder(env, kinds, noise_scale)))
+    record = jax.jit(jax.vmap(make_recorder(env, kinds, noise_scale, steps)))
     kind_of = np.arange(episodes) % len(kinds)
     batch = min(batch, episodes)
     writer = ShardWriter(out, config={"kinds": kinds, "task": task, "preset": preset, "seed": seed,
                                       "noise_scale": noise_scale, "control_dt": env.cfg.control_dt,
+                                      "steps": int(steps or env.cfg.episode_length),
                                       "views": list(env.cfg.render.views), "object_names": list(env.object_names)})
     keys = jax.random.split(jax.random.key(seed), episodes)
     t0 = time.time()
