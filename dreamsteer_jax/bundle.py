@@ -8,8 +8,9 @@ Layout::
     DIR/policy/
     DIR/value/
 
-``load_bundle`` rebuilds each model from the preset's config and refuses a bundle whose stored
-config differs from it (a mismatched checkpoint/config pair), naming the first differing field.
+``load_bundle`` rebuilds each model from the preset's config, with the overrides the bundle was
+trained with (``Config.overrides``, recorded in its manifest) re-applied, and refuses a bundle whose
+stored config differs from that (a mismatched checkpoint/config pair), naming the first differing field.
 Bundled checkpoints ship inside the package under ``dreamsteer_jax/checkpoints/<preset>``.
 """
 
@@ -132,9 +133,17 @@ def load_component(path: str | os.PathLike, cfg: Config, component: str, stored_
     return _cast_params(checkpoint.load_model(template, str(Path(path) / component)), jnp.float32)
 
 
+def bundle_config(path: str | os.PathLike, preset: str, overrides: tuple[str, ...] | list[str] = ()) -> Config:
+    """The config the bundle at ``path`` was built with: ``preset`` plus the overrides its manifest
+    records, then ``overrides`` (e.g. steering settings for this run; one that changes a model's
+    config is refused when the bundle is read)."""
+    manifest = read_versioned_json(path, "bundle.json", FORMAT_VERSION, "checkpoint bundle")
+    return get_config(preset, (*manifest["config"].get("overrides", ()), *overrides))
+
+
 def compact_bundle(path: str | os.PathLike, preset: str, dtype: str = "bfloat16") -> None:
     """Rewrites a float32 bundle's parameters in ``dtype`` (halves the size of shipped checkpoints)."""
-    cfg = get_config(preset)
+    cfg = bundle_config(path, preset)
     manifest = read_manifest(path, cfg)
     stored = manifest.get("param_dtype", "float32")
     for component in COMPONENTS:
@@ -145,10 +154,12 @@ def compact_bundle(path: str | os.PathLike, preset: str, dtype: str = "bfloat16"
                                       "param_dtype": dtype})
 
 
-def load_bundle(path: str | os.PathLike | None, preset: str) -> tuple[Config, SteerSystem, SteerParams]:
-    """Loads a bundle (default: the one shipped for ``preset``) into a steering system."""
-    cfg = get_config(preset)
+def load_bundle(path: str | os.PathLike | None, preset: str, overrides: tuple[str, ...] | list[str] = ()
+                ) -> tuple[Config, SteerSystem, SteerParams]:
+    """Loads a bundle (default: the one shipped for ``preset``) into a steering system, with the
+    config it was built with (``bundle_config``; ``overrides`` are applied on top)."""
     path = Path(path) if path is not None else bundled_path(preset)
+    cfg = bundle_config(path, preset, overrides)
     stored = read_manifest(path, cfg).get("param_dtype", "float32")
     modules = {c: load_component(path, cfg, c, stored) for c in COMPONENTS}
     policy, policy_params = policy_lib.FlowPolicy.from_model(modules["policy"])
@@ -186,10 +197,10 @@ def load_bundle_or_random(path: str | os.PathLike | None, preset: str) -> tuple[
     return random_bundle(preset)
 
 
-def save_random_bundle(out: str | os.PathLike, preset: str, seed: int = 0) -> Path:
-    """Writes randomly initialised models of ``preset`` as a bundle folder at ``out`` (smoke runs
-    and tests of the ``--checkpoints`` path, e.g. ``dreamsteer eval --preset tiny``)."""
-    cfg = get_config(preset)
+def save_random_bundle(out: str | os.PathLike, preset: str, seed: int = 0, overrides: tuple[str, ...] = ()) -> Path:
+    """Writes randomly initialised models of ``preset`` (with ``overrides``) as a bundle folder at
+    ``out`` (smoke runs and tests of the ``--checkpoints`` path, e.g. ``dreamsteer eval --preset tiny``)."""
+    cfg = get_config(preset, overrides)
     keys = jax.random.split(jax.random.key(seed), len(COMPONENTS))
     for key, component in zip(keys, COMPONENTS):
         module = MODULES[component](_component_cfg(cfg, component), rngs=nnx.Rngs(key))

@@ -57,13 +57,17 @@ def generate(kind: Kind = "expert", split: str = "policy_train", episodes: int =
 
 def train(model: tyro.conf.Positional[Model], preset: Preset = "tiny", data: tuple[str, ...] = (),
           out: str = "runs/model", steps: Optional[int] = None, batch_size: Optional[int] = None,
-          tokenizer: Optional[str] = None, seed: int = 0) -> None:
+          tokenizer: Optional[str] = None, seed: int = 0, override: tuple[str, ...] = ()) -> None:
     """Trains one component (tokenizer, world-model, policy, value) on dataset folders ``data``.
-    Resumes from the latest checkpoint in ``out``."""
-    from dreamsteer_jax.train.entry import train_component
+    Resumes from the latest checkpoint in ``out``. ``--override path=value ...`` edits the preset's
+    config, e.g. ``--override policy.target_loss_weight=1.0 train.policy.lr=1e-4``. Updates
+    ``out/bundle.json``: once all four components are trained into ``out`` it is a bundle for
+    ``--checkpoints`` (recording the overrides, which loading re-applies)."""
+    from dreamsteer_jax.train.entry import train_component, update_bundle_manifest
 
     train_component(model, preset=preset, data=list(data), out=out, steps=steps, batch_size=batch_size,
-                    tokenizer=tokenizer, seed=seed)
+                    tokenizer=tokenizer, seed=seed, overrides=override)
+    update_bundle_manifest(out, preset, override)
 
 
 def eval(method: Method = "full", task: str = "heldout_ood", trials: int = 16, preset: Preset = "tiny",  # noqa: A001

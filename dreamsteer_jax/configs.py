@@ -3,12 +3,16 @@
 Presets: ``tiny`` (unit tests, CI, CPU), ``sim`` (the simulated benchmark and bundled checkpoints),
 ``paper`` (the paper's sizes, for speed benchmarks with random weights). Every module owns its
 dataclass and its ``PRESETS``; this file only groups them, so one preset name sizes everything
-consistently. Override fields with ``dataclasses.replace`` or from the command line (tyro).
+consistently. Override fields with ``dataclasses.replace``, or by dotted path (``get_config("sim",
+["policy.target_loss_weight=1.0"])``; the CLIs' ``--override``). A config records its overrides, so
+a bundle trained with some re-applies them when it is loaded (``bundle.load_bundle``).
 """
 
 from __future__ import annotations
 
 import dataclasses
+import json
+from collections.abc import Sequence
 from typing import Any
 
 from dreamsteer_jax.models import policy as policy_lib
@@ -46,6 +50,7 @@ class Config:
     steer: SteerConfig
     train: TrainSchedule
     execute_steps: int = 5  # control steps executed per steering step (method.md)
+    overrides: tuple[str, ...] = ()  # "path=value" edits of the preset this config carries (get_config)
 
     def __post_init__(self):
         # env.observe always returns every view of types.VIEWS (absent ones zero and masked)
@@ -99,10 +104,72 @@ _TRAIN = {
 }
 
 
-def get_config(preset: str) -> Config:
-    """The named preset; raises KeyError listing the valid names."""
+def get_config(preset: str, overrides: Sequence[str] = ()) -> Config:
+    """The named preset with ``overrides`` ("dotted.path=value", applied in order) applied;
+    raises KeyError listing the valid names (presets, fields) and ValueError for a bad value."""
     if preset not in PRESET_NAMES:
         raise KeyError(f"preset {preset!r} unknown; valid: {list(PRESET_NAMES)}")
+    cfg = _preset(preset)
+    for item in overrides:
+        cfg = apply_override(cfg, item)
+    return dataclasses.replace(cfg, overrides=tuple(overrides)) if overrides else cfg
+
+
+def apply_override(cfg: Any, item: str) -> Any:
+    """``cfg`` (a frozen config dataclass) with the field at ``path`` set, for ``item`` =
+    "path=value", e.g. "policy.target_loss_weight=1.0" or "env.render.views=[\"left\"]".
+    The value is parsed as JSON where it parses (numbers, true/false, lists, null), else taken as a
+    string, and must fit the field's current type; the dataclasses' own checks then run."""
+    path, sep, raw = item.partition("=")
+    if not sep or not path:
+        raise ValueError(f"override {item!r}: expected 'dotted.path=value'")
+    names = path.strip().split(".")
+    return _replace_at(cfg, names, raw.strip(), path.strip())
+
+
+def _replace_at(obj: Any, names: list[str], raw: str, path: str) -> Any:
+    fields = {f.name for f in dataclasses.fields(obj)} - {"overrides", "name"}
+    if names[0] not in fields:
+        raise KeyError(f"override {path!r}: {type(obj).__name__} has no field {names[0]!r}; valid: {sorted(fields)}")
+    current = getattr(obj, names[0])
+    if len(names) > 1:
+        if not dataclasses.is_dataclass(current):
+            raise KeyError(f"override {path!r}: {type(obj).__name__}.{names[0]} is a {type(current).__name__}, "
+                           "not a config with fields")
+        value = _replace_at(current, names[1:], raw, path)
+    elif dataclasses.is_dataclass(current):
+        raise ValueError(f"override {path!r}: {names[0]} is a {type(current).__name__}; set one of its fields "
+                         f"({', '.join(f.name for f in dataclasses.fields(current))})")
+    else:
+        value = _parse_like(current, raw, path)
+    return dataclasses.replace(obj, **{names[0]: value})
+
+
+def _parse_like(current: Any, raw: str, path: str) -> Any:
+    """``raw`` parsed to the type of ``current`` (the field's preset value)."""
+    try:
+        value = json.loads(raw)
+    except json.JSONDecodeError:
+        value = raw
+    if current is None or value is None:
+        return value
+    ok = {bool: lambda v: isinstance(v, bool),
+          int: lambda v: isinstance(v, int) and not isinstance(v, bool),
+          float: lambda v: isinstance(v, (int, float)) and not isinstance(v, bool),
+          str: lambda v: True,
+          tuple: lambda v: isinstance(v, list)}
+    kind = next((t for t in ok if isinstance(current, t)), None)
+    if kind is str:
+        return value if isinstance(value, str) else raw
+    if kind is None or not ok[kind](value):
+        raise ValueError(f"override {path!r}: expected a {type(current).__name__} like {json.dumps(current)}, "
+                         f"got {raw!r}")
+    if kind is tuple:
+        return tuple(_parse_like(current[0], json.dumps(v), path) if current else v for v in value)
+    return kind(value)
+
+
+def _preset(preset: str) -> Config:
     return Config(
         name=preset,
         env=env_lib.PRESETS[preset],

@@ -62,6 +62,9 @@ class Args:
     # the components trained here continue from --base's weights (fresh optimizer and schedule;
     # the world model's curriculum continues at the base's step count) instead of a fresh init
     warm_start: bool = False
+    # "path=value" edits of the preset for the components trained here (configs.get_config), e.g.
+    # --override policy.target_loss_weight=1.0; the bundle records them and load_bundle re-applies them
+    override: tuple[str, ...] = ()
 
 
 # Shares of the training time when a budget is set (about what each took on one H100).
@@ -116,8 +119,9 @@ def main(args: Args) -> None:
     # model train on the (possibly copied) tokenizer's latents
     copied = [COMPONENT_DIRS[c] for c in TRAIN_SHARE if c not in args.components]
     lent = copied + ([COMPONENT_DIRS[c] for c in args.components] if args.warm_start else [])
-    base_manifest = read_manifest(args.base, get_config(args.preset), lent) if args.base is not None else {}
-    _copy_components(args.base, out, args.preset, copied, base_manifest.get("param_dtype", "float32"))
+    cfg = get_config(args.preset, args.override)
+    base_manifest = read_manifest(args.base, cfg, lent) if args.base is not None else {}
+    _copy_components(args.base, out, cfg, copied, base_manifest.get("param_dtype", "float32"))
     steps = {"tokenizer": args.tokenizer_steps, "policy": args.policy_steps, "value": args.value_steps,
              "world-model": args.world_model_steps}
     order = tuple((c, ds) for c, ds in (("tokenizer", world), ("policy", dirs["policy"]), ("value", world),
@@ -133,7 +137,7 @@ def main(args: Args) -> None:
         key = COMPONENT_DIRS[component]
         warm = {"init_from": args.base, "init_step": _trained_steps(base_manifest, key)} if args.warm_start else {}
         history = train_component(component, args.preset, ds, out, steps=steps[component], batch_size=batch,
-                                  seed=args.seed, time_limit_s=limit, **warm)
+                                  seed=args.seed, time_limit_s=limit, overrides=args.override, **warm)
         last = history[-1] if history else {}
         trained_steps[key] = last.get("step")
         rows.append({"stage": f"train {component}", "steps": last.get("step"), "time_limit_s": limit, **warm,
@@ -148,7 +152,8 @@ def main(args: Args) -> None:
                                              "steps": trained_steps,
                                              **({"warm_started": {c: _trained_steps(base_manifest, c)
                                                                   for c in trained_steps}} if args.warm_start else {}),
-                                             **(_base_provenance(base_manifest, copied) if copied else {})})
+                                             **(_base_provenance(base_manifest, copied) if copied else {})},
+                    overrides=args.override)
     if args.compact:
         compact_bundle(out, args.preset)
     check = _first_check(out, args.preset, args.check_trials, args.seed) if args.check_trials else []
@@ -179,15 +184,13 @@ def _base_provenance(base_manifest: dict, copied: list[str]) -> dict:
             "base": {k: v for k, v in base_manifest.items() if k not in ("config", "format_version", "components")}}
 
 
-def _copy_components(base: str | None, out: str, preset: str, components: list[str], stored: str) -> None:
+def _copy_components(base: str | None, out: str, cfg, components: list[str], stored: str) -> None:
     """Writes ``components`` of the bundle at ``base`` (parameters stored as ``stored``) into
     ``out`` as float32 parameters (the build's own format, compacted with the rest at the end),
     replacing any left at ``out``."""
     from dreamsteer_jax.bundle import load_component
-    from dreamsteer_jax.configs import get_config
     from dreamsteer_jax.train import checkpoint
 
-    cfg = get_config(preset)
     for c in components:
         checkpoint.save_model(load_component(base, cfg, c, stored), str(Path(out) / c))
 

@@ -474,6 +474,38 @@ def test_bundle_written_before_a_config_field_existed_matches_its_default(bundle
         bundle_lib.read_manifest(path, changed)
 
 
+def test_bundle_trained_with_overrides_reapplies_them_when_loaded(tmp_path):
+    path = tmp_path / "overridden"
+    bundle_lib.save_random_bundle(path, "tiny", overrides=("policy.target_loss_weight=0.5",))
+    cfg, system, _ = bundle_lib.load_bundle(path, "tiny")  # no override given: the bundle's own
+    assert cfg.policy.target_loss_weight == 0.5 and cfg.overrides == ("policy.target_loss_weight=0.5",)
+    bundle_lib.load_bundle(path, "tiny", overrides=("steer.max_samples=3",))  # steering settings on top
+    with pytest.raises(ValueError, match=r"config.policy.target_loss_weight: bundle has 0.5, preset has 0.0"):
+        bundle_lib.load_bundle(path, "tiny", overrides=("policy.target_loss_weight=0.0",))
+
+
+@pytest.mark.parametrize("item,err,match", [
+    ("policy.nope=1", KeyError, r"override 'policy.nope': PolicyConfig has no field 'nope'; valid: \[.*'width'"),
+    ("policy.width=abc", ValueError, r"override 'policy.width': expected a int like 64, got 'abc'"),
+    ("train.policy.steps=1.5", ValueError, r"override 'train.policy.steps': expected a int like 30, got '1.5'"),
+    ("policy=1", ValueError, r"override 'policy': policy is a PolicyConfig; set one of its fields"),
+    ("policy.width.x=1", KeyError, r"PolicyConfig.width is a int, not a config with fields"),
+    ("width", ValueError, r"override 'width': expected 'dotted.path=value'"),
+    ("policy.target_loss_weight=-1", ValueError, r"PolicyConfig.target_loss_weight: expected a finite value >= 0"),
+])
+def test_config_override_errors_name_the_field(item, err, match):
+    with pytest.raises(err, match=match):
+        get_config("tiny", [item])
+
+
+def test_config_overrides_parse_to_the_field_types():
+    cfg = get_config("tiny", ["policy.target_loss_weight=1", "train.policy.steps=7", "policy.film=false",
+                              'env.render.views=["left", "right", "wrist"]', "steer.max_samples=3"])
+    assert cfg.policy.target_loss_weight == 1.0 and isinstance(cfg.policy.target_loss_weight, float)
+    assert cfg.train.policy.steps == 7 and cfg.policy.film is False and cfg.steer.max_samples == 3
+    assert cfg.env.render.views == ("left", "right", "wrist") and get_config("tiny").overrides == ()
+
+
 def test_bundle_manifest_corrupt_or_wrong_version(bundle_dir, tmp_path):
     path = copy_tree(bundle_dir, tmp_path / "b")
     (path / "bundle.json").write_text('{"format_version": 1, "preset": "ti')

@@ -19,3 +19,19 @@ def test_bad_choices_exit_with_an_error(argv, capsys):
     with pytest.raises(SystemExit) as e:
         main(argv)
     assert e.value.code != 0
+
+
+def test_train_commands_leave_a_bundle_that_loads_with_its_overrides(tmp_path):
+    """The README's command sequence: generate, train the four components into one folder (the
+    policy with a config override), then load it as a bundle: the manifest written by `train`
+    records the override and loading re-applies it."""
+    from dreamsteer_jax.bundle import load_bundle
+
+    data, out = str(tmp_path / "data"), str(tmp_path / "bundle")
+    main(["generate", "--kind", "noisy_expert", "--episodes", "2", "--batch", "2", "--steps", "8", "--out", data])
+    for model in ("tokenizer", "world-model", "value"):
+        main(["train", model, "--data", data, "--out", out, "--steps", "2"])
+    main(["train", "policy", "--data", data, "--out", out, "--steps", "2",
+          "--override", "policy.target_loss_weight=0.5"])
+    cfg, system, _ = load_bundle(out, "tiny")
+    assert cfg.overrides == ("policy.target_loss_weight=0.5",) and cfg.policy.target_loss_weight == 0.5

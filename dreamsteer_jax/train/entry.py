@@ -3,7 +3,9 @@
 Every component trains through ``trainer.fit`` (AdamW, clipping, warmup-cosine, orbax resume,
 JSONL metrics, progress bar) and leaves its parameters in ``out/<component>``, the layout a
 checkpoint bundle uses (see dreamsteer_jax.bundle), so ``out`` becomes a bundle once all four are
-trained into it and ``write_manifest`` is called (``finalize_bundle``).
+trained into it. ``dreamsteer train`` keeps ``out/bundle.json`` current after every component
+(``update_bundle_manifest``: the preset and every override the components were trained with);
+scripts that train all four write it once at the end (``finalize_bundle``).
 
 Data selection follows the paper's split of responsibilities:
   tokenizer    every frame of every dataset given
@@ -54,18 +56,20 @@ def _tokenizer_params(cfg: Config, path: str | None, out: str):
 def train_component(component: str, preset: str, data: Sequence[str], out: str, steps: int | None = None,
                     batch_size: int | None = None, tokenizer: str | None = None, seed: int = 0,
                     progress: bool = True, time_limit_s: float | None = None, init_from: str | None = None,
-                    init_step: int = 0) -> list[dict]:
+                    init_step: int = 0, overrides: Sequence[str] = ()) -> list[dict]:
     """Trains ``component`` on ``data`` into ``out/<component>``; returns the logged metrics.
     ``time_limit_s``: stop early (and save) after this much training wall time.
     ``init_from``: a bundle folder whose ``component`` this run continues (warm start: its
     weights, a fresh optimizer and schedule); ``init_step``: the steps those weights were trained
     (the world model's curriculum continues from there). A run folder with checkpoints under
-    ``out`` still resumes from them first."""
+    ``out`` still resumes from them first. ``overrides``: "path=value" edits of the preset
+    (``configs.get_config``), e.g. "policy.target_loss_weight=1.0"; pass the same ones to
+    ``finalize_bundle`` so the bundle records them."""
     if component not in COMPONENT_DIRS:
         raise KeyError(f"component {component!r} unknown; valid: {sorted(COMPONENT_DIRS)}")
     if not data:
         raise ValueError("train: no --data folders given")
-    cfg = get_config(preset)
+    cfg = get_config(preset, overrides)
     tc = _train_cfg(cfg, component, steps, batch_size, seed, time_limit_s)
     workers = max(1, min(8, (os.cpu_count() or 2) - 1))
     prefetchers = contextlib.ExitStack()  # closes the worker threads when training ends or fails
@@ -126,12 +130,32 @@ def _move(run_dir: str, name: str, out: str, dest: str | None = None) -> None:
     os.replace(src, dst)
 
 
-def finalize_bundle(out: str, preset: str, extra: dict | None = None) -> Path:
-    """Writes ``out/bundle.json`` once all four components are in ``out``."""
+def update_bundle_manifest(out: str, preset: str, overrides: Sequence[str] = ()) -> Path:
+    """Writes ``out/bundle.json`` for the components trained into ``out`` so far: the config is
+    ``preset`` with the overrides an earlier manifest there recorded (same preset) followed by
+    ``overrides``. Once all four components are in ``out`` it is a loadable bundle."""
+    import json
+
+    from dreamsteer_jax.bundle import COMPONENTS, write_manifest
+
+    earlier: tuple[str, ...] = ()
+    path = Path(out) / "bundle.json"
+    if path.exists():
+        old = json.loads(path.read_text())
+        if old.get("preset") == preset:
+            earlier = tuple(old.get("config", {}).get("overrides", ()))
+    merged = (*earlier, *(o for o in overrides if o not in earlier))
+    present = [c for c in COMPONENTS if (Path(out) / c).is_dir()]
+    return write_manifest(out, get_config(preset, merged), components=present)
+
+
+def finalize_bundle(out: str, preset: str, extra: dict | None = None, overrides: Sequence[str] = ()) -> Path:
+    """Writes ``out/bundle.json`` once all four components are in ``out`` (the config: ``preset``
+    with ``overrides``, which ``load_bundle`` re-applies)."""
     from dreamsteer_jax.bundle import COMPONENTS, write_manifest
 
     missing = [c for c in COMPONENTS if not (Path(out) / c).is_dir()]
     if missing:
         raise FileNotFoundError(f"bundle {out!r}: components {missing} not trained yet")
-    return write_manifest(out, get_config(preset), extra=extra)
+    return write_manifest(out, get_config(preset, overrides), extra=extra)
 
