@@ -1,0 +1,30 @@
+# Two policy rebuilds side by side on one GPU, same demonstrations (same seed), differing in one
+# config field: the auxiliary grasp-point loss off (w0) and on (w1, policy.target_loss_weight=1.0).
+# Each: build (policy only, other components from $BASE) -> policy_fit -> policy_quality.
+#
+#   BASE=dreamsteer_jax/checkpoints/sim bash experiments/gpu/policy_ablation.sh    # carry .whl
+#
+# Leaves in $OUT/<tag>/: the results files, logs, and policy.tar (the trained policy + bundle.json;
+# unpack over a copy of $BASE to get the bundle). Knobs: EPISODES, STEPS, BATCH, BUDGET (s of each
+# build), T_FIT, T_QUALITY, TRIALS.
+set -o pipefail
+. experiments/gpu/setup.sh || exit 1
+BASE=$(realpath "${BASE:?bundle the other components come from}")
+run() {
+  local tag=$1; shift
+  local R="$OUT/$tag" B="/tmp/bundle_$tag"
+  mkdir -p "$R"
+  python3 experiments/build_sim_bundle.py --out "$B" --data "/tmp/data_$tag" --results "$R" --gen-batch 256 \
+    --check-trials 0 --components policy --base "$BASE" --policy-episodes "${EPISODES:-1024}" \
+    --policy-episode-steps 64 --policy-steps "${STEPS:-6000}" --policy-batch-size "${BATCH:-128}" \
+    --budget-s "${BUDGET:-330}" "$@" 2>&1 | grep -v -e warp -e 'it/s]' -e 's/it]' > "$R/build.log"
+  tar -C "$B" -cf "$R/policy.tar" policy bundle.json
+  rm -rf "/tmp/data_$tag"
+  timeout "${T_FIT:-45}" python3 experiments/policy_fit.py --checkpoints "$B" --results "$R" > "$R/fit.log" 2>&1
+  timeout "${T_QUALITY:-110}" python3 experiments/policy_quality.py --checkpoints "$B" --trials "${TRIALS:-200}" \
+    --results "$R" 2>&1 | grep -v -e warp -e 'it/s]' -e 's/it]' > "$R/quality.log"
+}
+run w0 &
+run w1 --override policy.target_loss_weight=1.0 &
+wait
+ls -laR "$OUT" | head -40
