@@ -133,7 +133,9 @@ def _move(run_dir: str, name: str, out: str, dest: str | None = None) -> None:
 def update_bundle_manifest(out: str, preset: str, overrides: Sequence[str] = ()) -> Path:
     """Writes ``out/bundle.json`` for the components trained into ``out`` so far: the config is
     ``preset`` with the overrides an earlier manifest there recorded (same preset) followed by
-    ``overrides``. Once all four components are in ``out`` it is a loadable bundle."""
+    ``overrides`` (a later override of the same path wins; an override stays recorded until one
+    sets that path again, e.g. back to the preset's value). Once all four components are in
+    ``out`` it is a loadable bundle."""
     import json
 
     from dreamsteer_jax.bundle import COMPONENTS, write_manifest
