@@ -233,3 +233,29 @@ def test_stats_are_stored_with_the_params(overfit):
     assert float(model.action_std[0, 0]) == 1.0  # row 0 joint deltas are always 0: std 1
     _, params = P.FlowPolicy.from_model(model)
     assert "action_std" in params and "proprio_mean" in params
+
+
+def test_grid_view_tokens_sample_mask_views_and_learn():
+    """``view_tokens="grid"``: the context gains V * g * g grid cells; an absent view's cells are
+    ignored like its pooled token; the policy still fits a small demo set."""
+    cfg = dataclasses.replace(CFG, view_tokens="grid")
+    pol = P.FlowPolicy(cfg)
+    params = pol.init(jax.random.key(0))
+    sample = jax.jit(pol.sample, static_argnames="K")
+    g = cfg.grid_size
+    ctx = P.FlowPolicyModel(cfg, rngs=nnx.Rngs(0)).encode(make_obs(), TOKENS)
+    assert ctx.mask.shape == (cfg.num_views * (g * g + 1) + 2,)
+    mask = jnp.ones((cfg.num_views,), bool).at[1].set(False)
+    a = make_obs(view_mask=mask)
+    b = make_obs(view_mask=mask, images=a.images.at[1].set(255 - a.images[1]))
+    ra = sample(params, a, TOKENS, jax.random.key(3), K=2)
+    assert ra.shape == (2, H + 1, 8)
+    np.testing.assert_allclose(ra, sample(params, b, TOKENS, jax.random.key(3), K=2), atol=1e-6)
+    raw = PT.fake_batch(8, H + 1, seed=0)
+    tcfg = trainer.TrainConfig(steps=60, batch_size=8, lr=3e-3, warmup_steps=5, weight_decay=0.0, log_every=10,
+                               ckpt_every=10_000)
+    _, history = PT.train_policy(cfg, lambda step: raw, tcfg, None, stats_batches=1, progress=False)
+    losses = [row["loss"] for row in history]
+    assert np.mean(losses[-2:]) < 0.5 * losses[0], losses
+    with pytest.raises(ValueError, match="PolicyConfig.view_tokens: expected 'pooled' or 'grid', got 'cells'"):
+        dataclasses.replace(CFG, view_tokens="cells")

@@ -171,6 +171,13 @@ class ConvEncoder(nnx.Module):
     def __call__(
         self, image: UInt8[Array, "h w 3"], cond: Float[Array, "Dc"] | None = None
     ) -> Float[Array, "D"]:
+        return self.features(image, cond)[0]
+
+    def features(
+        self, image: UInt8[Array, "h w 3"], cond: Float[Array, "Dc"] | None = None
+    ) -> tuple[Float[Array, "D"], Float[Array, "g g C"]]:
+        """The pooled output of ``__call__`` and the last stage's feature grid it was read from
+        (g = the image size after the strides, C = ``channels[-1]``), from one pass."""
         check_image(image, self.image_size, "image")
         if (cond is None) != (self.cond_dim == 0):
             raise ValueError(
@@ -189,7 +196,7 @@ class ConvEncoder(nnx.Module):
         pooled = x.mean(axis=(0, 1))
         out = self.out_norm(self.readout(jnp.concatenate([keypoints, pooled])))
         chex.assert_shape(out, (self.out_dim,))
-        return out
+        return out, x
 
 
 def sinusoidal_embedding(

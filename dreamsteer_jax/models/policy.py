@@ -28,7 +28,11 @@ Context (computed once per observation): each present view -> a shared ``ConvEnc
 (FiLM-conditioned on the instruction embedding) + a learned view embedding; the proprio vector
 (joint_pos 7, ee_pos 3, ee_quat 4, gripper_width 1 = 15, standardised with stored statistics)
 -> MLP; the instruction embedding -> linear. These V + 2 tokens (missing views masked out via
-``view_mask``) are projected once into per-layer cross-attention keys/values.
+``view_mask``) are projected once into per-layer cross-attention keys/values. With
+``view_tokens="grid"`` the encoder's last feature grid (g x g cells per view, linear + learned 2-D
+position + view embedding) is added as V * g * g more tokens: a single pooled token per view
+has to squeeze the object's position into a few keypoints, and the pooled policies reach mostly
+for the average position (below); grid cells let the action expert attend to where things are.
 
 Auxiliary localisation (training only, ``target_loss_weight > 0``): an MLP head reads the V
 (instruction-conditioned) view features and regresses the named object's grasp point
@@ -127,6 +131,10 @@ class PolicyConfig:
     film: bool = True  # instruction-conditioned vision features
     text: text_lib.TextConfig = text_lib.PRESETS["tiny"]
     target_loss_weight: float = 0.0  # auxiliary grasp-point regression from the views (0 = no head)
+    # "pooled": one context token per view (the encoder's keypoint + average readout); "grid": also
+    # the last encoder stage's feature grid as g*g tokens per view (2-D position embeddings), so
+    # the action expert can attend to where things are
+    view_tokens: str = "pooled"
 
     def __post_init__(self):
         for name in ("image_size", "num_views", "horizon", "width", "num_heads", "mlp_ratio", "flow_steps"):
@@ -145,12 +153,22 @@ class PolicyConfig:
             )
         if min(self.time_beta) <= 0:
             raise ValueError(f"PolicyConfig.time_beta: expected positive (a, b), got {self.time_beta}")
+        if self.view_tokens not in ("pooled", "grid"):
+            raise ValueError(f"PolicyConfig.view_tokens: expected 'pooled' or 'grid', got {self.view_tokens!r}")
         if not (math.isfinite(self.target_loss_weight) and self.target_loss_weight >= 0):
             raise ValueError(f"PolicyConfig.target_loss_weight: expected a finite value >= 0, got {self.target_loss_weight}")
 
     @property
     def chunk_shape(self) -> tuple[int, int]:
         return (self.horizon + 1, JOINT_DIM)
+
+    @property
+    def grid_size(self) -> int:
+        """g: the side of the encoder's last feature grid ("SAME" padding: ceil-divided per stage)."""
+        g = self.image_size
+        for s in self.enc_strides:
+            g = -(-g // s)
+        return g
 
 
 PRESETS: dict[str, PolicyConfig] = {
@@ -244,6 +262,9 @@ class FlowPolicyModel(nnx.Module):
             cfg.image_size, cfg.enc_channels, cfg.enc_strides, d, cond_dim=t if cfg.film else 0, rngs=rngs
         )
         self.view_embed = nnx.Param(0.02 * jax.random.normal(rngs.params(), (cfg.num_views, d)))
+        if cfg.view_tokens == "grid":
+            self.grid_proj = nnx.Linear(cfg.enc_channels[-1], d, rngs=rngs)
+            self.grid_pos = nnx.Param(0.02 * jax.random.normal(rngs.params(), (cfg.grid_size**2, d)))
         self.proprio_mlp = MLP(PROPRIO_DIM, d, d, rngs=rngs)
         self.text_proj = nnx.Linear(t, d, rngs=rngs)
         self.ctx_norm = nnx.LayerNorm(d, rngs=rngs)
@@ -289,7 +310,8 @@ class FlowPolicyModel(nnx.Module):
 
     # ----- the two halves ---------------------------------------------------------------------
     def encode(self, obs: Observation, tokens: Int[Array, "L"]) -> PolicyContext:
-        """Observation + instruction -> per-layer K/V of the V + 2 context tokens."""
+        """Observation + instruction -> per-layer K/V of the context tokens: V views + proprio +
+        instruction (S = V + 2), with ``view_tokens="grid"`` preceded by V * g * g grid cells."""
         return self._encode(obs, tokens)[0]
 
     def _encode(self, obs: Observation, tokens: Int[Array, "L"]) -> tuple[PolicyContext, Float[Array, "V D"]]:
@@ -298,11 +320,18 @@ class FlowPolicyModel(nnx.Module):
         text_lib.check_tokens(tokens, self.cfg.text)
         e = self.text(tokens)
         cond = e if self.cfg.film else None
-        features = jax.vmap(lambda img: self.vision(img, cond))(obs.images)
+        features, grids = jax.vmap(lambda img: self.vision.features(img, cond))(obs.images)
         proprio = (proprio_vector(obs) - self.proprio_mean[...]) / self.proprio_std[...]
-        ctx = jnp.concatenate([features + self.view_embed[...], self.proprio_mlp(proprio)[None], self.text_proj(e)[None]])
-        ctx = self.ctx_norm(ctx)
+        views = features + self.view_embed[...]
+        ctx = jnp.concatenate([views, self.proprio_mlp(proprio)[None], self.text_proj(e)[None]])
         mask = jnp.concatenate([obs.view_mask, jnp.ones((2,), bool)])
+        if self.cfg.view_tokens == "grid":
+            v, g = self.cfg.num_views, self.cfg.grid_size
+            chex.assert_shape(grids, (v, g, g, self.cfg.enc_channels[-1]))
+            cells = self.grid_proj(grids.reshape(v, g * g, -1)) + self.grid_pos[...][None] + self.view_embed[...][:, None]
+            ctx = jnp.concatenate([cells.reshape(v * g * g, -1), ctx])
+            mask = jnp.concatenate([jnp.repeat(obs.view_mask, g * g), mask])
+        ctx = self.ctx_norm(ctx)
         keys, values = self.expert.map(lambda block: block.cross_attn.kv(ctx))
         return PolicyContext(keys=keys, values=values, mask=mask), features
 
