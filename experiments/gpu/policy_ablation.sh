@@ -1,8 +1,10 @@
-# Two policy rebuilds side by side on one GPU, same demonstrations (same seed), differing in one
-# config field: the auxiliary grasp-point loss off (w0) and on (w1, policy.target_loss_weight=1.0).
-# Each: build (policy only, other components from $BASE) -> policy_fit -> policy_quality.
+# Policy rebuilds side by side on one GPU, from the same demonstrations (same seed), each with its
+# own config overrides. Each variant: build (policy only, other components from $BASE) ->
+# policy_fit -> policy_quality. Variants are "tag:override,override,..." (default: the preset's
+# pooled policy and the grid-token one):
 #
 #   BASE=dreamsteer_jax/checkpoints/sim bash experiments/gpu/policy_ablation.sh    # carry .whl
+#   BASE=... bash experiments/gpu/policy_ablation.sh pooled: aux:policy.target_loss_weight=1.0
 #
 # Leaves in $OUT/<tag>/: the results files, logs, and policy.tar (the trained policy + bundle.json;
 # unpack over a copy of $BASE to get the bundle). Knobs: EPISODES, STEPS, BATCH, BUDGET (s of each
@@ -24,7 +26,11 @@ run() {
   timeout "${T_QUALITY:-110}" python3 experiments/policy_quality.py --checkpoints "$B" --trials "${TRIALS:-200}" \
     --results "$R" 2>&1 | grep -v -e warp -e 'it/s]' -e 's/it]' > "$R/quality.log"
 }
-run w0 &
-run w1 --override policy.target_loss_weight=1.0 &
+specs=("$@")
+[ ${#specs[@]} -eq 0 ] && specs=(pooled: grid:policy.view_tokens=grid)
+for spec in "${specs[@]}"; do
+  overrides=${spec#*:}
+  run "${spec%%:*}" ${overrides:+--override ${overrides//,/ }} &
+done
 wait
 ls -laR "$OUT" | head -40
