@@ -135,20 +135,22 @@ def update_bundle_manifest(out: str, preset: str, overrides: Sequence[str] = ())
     ``preset`` with the overrides an earlier manifest there recorded (same preset) followed by
     ``overrides`` (a later override of the same path wins; an override stays recorded until one
     sets that path again, e.g. back to the preset's value). Once all four components are in
-    ``out`` it is a loadable bundle."""
+    ``out`` it is a loadable bundle. The earlier manifest's other records are kept."""
     import json
 
     from dreamsteer_jax.bundle import COMPONENTS, write_manifest
 
     earlier: tuple[str, ...] = ()
+    kept: dict = {}  # what an earlier manifest recorded besides the config (provenance, param_dtype)
     path = Path(out) / "bundle.json"
     if path.exists():
         old = json.loads(path.read_text())
         if old.get("preset") == preset:
             earlier = tuple(old.get("config", {}).get("overrides", ()))
+            kept = {k: v for k, v in old.items() if k not in ("format_version", "preset", "config", "components")}
     merged = (*earlier, *(o for o in overrides if o not in earlier))
     present = [c for c in COMPONENTS if (Path(out) / c).is_dir()]
-    return write_manifest(out, get_config(preset, merged), components=present)
+    return write_manifest(out, get_config(preset, merged), components=present, extra=kept)
 
 
 def finalize_bundle(out: str, preset: str, extra: dict | None = None, overrides: Sequence[str] = ()) -> Path:
