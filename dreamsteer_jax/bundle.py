@@ -100,7 +100,7 @@ def read_manifest(path: str | os.PathLike, cfg: Config, components: tuple[str, .
     return manifest
 
 
-def _cast_params(module: nnx.Module, dtype) -> nnx.Module:
+def cast_module_params(module: nnx.Module, dtype) -> nnx.Module:
     """Casts a module's floating ``nnx.Param`` leaves (concrete arrays or abstract shapes) to
     ``dtype`` in place; statistics and other variables keep their dtype."""
     params = nnx.state(module, nnx.Param)
@@ -129,8 +129,8 @@ def load_component(path: str | os.PathLike, cfg: Config, component: str, stored_
     if stored_dtype is None:
         stored_dtype = read_manifest(path, cfg, (component,)).get("param_dtype", "float32")
     cls, ccfg = MODULES[component], _component_cfg(cfg, component)
-    template = _cast_params(nnx.eval_shape(lambda: cls(ccfg, rngs=nnx.Rngs(0))), jnp.dtype(stored_dtype))
-    return _cast_params(checkpoint.load_model(template, str(Path(path) / component)), jnp.float32)
+    template = cast_module_params(nnx.eval_shape(lambda: cls(ccfg, rngs=nnx.Rngs(0))), jnp.dtype(stored_dtype))
+    return cast_module_params(checkpoint.load_model(template, str(Path(path) / component)), jnp.float32)
 
 
 def bundle_config(path: str | os.PathLike, preset: str, overrides: tuple[str, ...] | list[str] = ()) -> Config:
@@ -147,7 +147,7 @@ def compact_bundle(path: str | os.PathLike, preset: str, dtype: str = "bfloat16"
     manifest = read_manifest(path, cfg)
     stored = manifest.get("param_dtype", "float32")
     for component in COMPONENTS:
-        module = _cast_params(load_component(path, cfg, component, stored), jnp.dtype(dtype))
+        module = cast_module_params(load_component(path, cfg, component, stored), jnp.dtype(dtype))
         checkpoint.save_model(module, str(Path(path) / component))
     write_manifest(path, cfg, extra={**{k: v for k, v in manifest.items()
                                          if k not in ("format_version", "preset", "config", "components")},

@@ -63,11 +63,11 @@ def train(model: tyro.conf.Positional[Model], preset: Preset = "tiny", data: tup
     config, e.g. ``--override policy.target_loss_weight=1.0 train.policy.lr=1e-4``. Updates
     ``out/bundle.json``: once all four components are trained into ``out`` it is a bundle for
     ``--checkpoints`` (recording the overrides, which loading re-applies)."""
-    from dreamsteer_jax.train.entry import train_component, update_bundle_manifest
+    from dreamsteer_jax.train.entry import COMPONENT_DIRS, train_component, update_bundle_manifest
 
     train_component(model, preset=preset, data=list(data), out=out, steps=steps, batch_size=batch_size,
                     tokenizer=tokenizer, seed=seed, overrides=override)
-    update_bundle_manifest(out, preset, override)
+    update_bundle_manifest(out, preset, override, trained=COMPONENT_DIRS[model])
 
 
 def eval(method: Method = "full", task: str = "heldout_ood", trials: int = 16, preset: Preset = "tiny",  # noqa: A001

@@ -25,7 +25,7 @@ def test_train_commands_leave_a_bundle_that_loads_with_its_overrides(tmp_path):
     """The README's command sequence: generate, train the four components into one folder (the
     policy with a config override), then load it as a bundle: the manifest written by `train`
     records the override and loading re-applies it."""
-    from dreamsteer_jax.bundle import load_bundle
+    from dreamsteer_jax.bundle import compact_bundle, load_bundle
 
     data, out = str(tmp_path / "data"), str(tmp_path / "bundle")
     main(["generate", "--kind", "noisy_expert", "--episodes", "2", "--batch", "2", "--steps", "8", "--out", data])
@@ -35,3 +35,6 @@ def test_train_commands_leave_a_bundle_that_loads_with_its_overrides(tmp_path):
           "--override", "policy.target_loss_weight=0.5"])
     cfg, system, _ = load_bundle(out, "tiny")
     assert cfg.overrides == ("policy.target_loss_weight=0.5",) and cfg.policy.target_loss_weight == 0.5
+    compact_bundle(out, "tiny")  # bfloat16 parameters, as shipped; a component retrained into it is cast too
+    main(["train", "value", "--data", data, "--out", out, "--steps", "3"])  # resumes its run at step 2
+    assert load_bundle(out, "tiny")[0].policy.target_loss_weight == 0.5

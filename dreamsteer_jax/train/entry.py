@@ -44,13 +44,27 @@ def _train_cfg(cfg: Config, component: str, steps: int | None, batch_size: int |
 
 
 def _tokenizer_params(cfg: Config, path: str | None, out: str):
+    """The frozen tokenizer: from ``path``, else ``out``'s own (stored in the dtype its
+    ``bundle.json`` records, e.g. bfloat16 in a compacted bundle), as float32 parameters."""
+    from dreamsteer_jax.bundle import load_component
+    from dreamsteer_jax.models import ModelParams
     from dreamsteer_jax.train.tokenizer_train import load_tokenizer
 
-    path = path or os.path.join(out, "tokenizer")
-    if not os.path.isdir(path):
-        raise FileNotFoundError(f"frozen tokenizer: no checkpoint at {path!r}; train it first "
+    where = path or os.path.join(out, "tokenizer")
+    if not os.path.isdir(where):
+        raise FileNotFoundError(f"frozen tokenizer: no checkpoint at {where!r}; train it first "
                                 f"(dreamsteer train tokenizer --out {out}) or pass --tokenizer DIR")
-    return load_tokenizer(cfg.vision, path)
+    if path is not None:
+        return load_tokenizer(cfg.vision, path)
+    return ModelParams.of(load_component(out, cfg, "tokenizer", _stored_dtype(out)))
+
+
+def _stored_dtype(out: str) -> str:
+    """The parameter dtype ``out/bundle.json`` records (float32 when there is none)."""
+    import json
+
+    manifest = Path(out) / "bundle.json"
+    return json.loads(manifest.read_text()).get("param_dtype", "float32") if manifest.exists() else "float32"
 
 
 def train_component(component: str, preset: str, data: Sequence[str], out: str, steps: int | None = None,
@@ -130,12 +144,14 @@ def _move(run_dir: str, name: str, out: str, dest: str | None = None) -> None:
     os.replace(src, dst)
 
 
-def update_bundle_manifest(out: str, preset: str, overrides: Sequence[str] = ()) -> Path:
+def update_bundle_manifest(out: str, preset: str, overrides: Sequence[str] = (), trained: str | None = None) -> Path:
     """Writes ``out/bundle.json`` for the components trained into ``out`` so far: the config is
     ``preset`` with the overrides an earlier manifest there recorded (same preset) followed by
     ``overrides`` (a later override of the same path wins; an override stays recorded until one
     sets that path again, e.g. back to the preset's value). Once all four components are in
-    ``out`` it is a loadable bundle. The earlier manifest's other records are kept."""
+    ``out`` it is a loadable bundle. The earlier manifest's other records are kept; where it says
+    the parameters are stored in a compact dtype (``compact_bundle``), the component just
+    ``trained`` into ``out`` (its folder name, saved in float32) is cast to that dtype too."""
     import json
 
     from dreamsteer_jax.bundle import COMPONENTS, write_manifest
@@ -149,8 +165,18 @@ def update_bundle_manifest(out: str, preset: str, overrides: Sequence[str] = ())
             earlier = tuple(old.get("config", {}).get("overrides", ()))
             kept = {k: v for k, v in old.items() if k not in ("format_version", "preset", "config", "components")}
     merged = (*earlier, *(o for o in overrides if o not in earlier))
+    cfg = get_config(preset, merged)
+    dtype = _stored_dtype(out)
+    if trained is not None and dtype != "float32":
+        import jax.numpy as jnp
+
+        from dreamsteer_jax.bundle import cast_module_params, load_component
+        from dreamsteer_jax.train import checkpoint
+
+        module = cast_module_params(load_component(out, cfg, trained, "float32"), jnp.dtype(dtype))
+        checkpoint.save_model(module, str(Path(out) / trained))
     present = [c for c in COMPONENTS if (Path(out) / c).is_dir()]
-    return write_manifest(out, get_config(preset, merged), components=present, extra=kept)
+    return write_manifest(out, cfg, components=present, extra=kept)
 
 
 def finalize_bundle(out: str, preset: str, extra: dict | None = None, overrides: Sequence[str] = ()) -> Path:
