@@ -85,6 +85,12 @@ def write_manifest(out: str | os.PathLike, cfg: Config, components=COMPONENTS, e
     return write_json_atomic(out / "bundle.json", manifest)
 
 
+def manifest_records(manifest: dict) -> dict:
+    """What a manifest records besides its format, preset, config and component list
+    (provenance, ``param_dtype``): the part a rewritten manifest keeps."""
+    return {k: v for k, v in manifest.items() if k not in ("format_version", "preset", "config", "components")}
+
+
 CONFIG_PART = {"tokenizer": "vision", "world_model": "world_model", "policy": "policy", "value": "value"}
 
 
@@ -149,9 +155,7 @@ def compact_bundle(path: str | os.PathLike, preset: str, dtype: str = "bfloat16"
     for component in COMPONENTS:
         module = cast_module_params(load_component(path, cfg, component, stored), jnp.dtype(dtype))
         checkpoint.save_model(module, str(Path(path) / component))
-    write_manifest(path, cfg, extra={**{k: v for k, v in manifest.items()
-                                         if k not in ("format_version", "preset", "config", "components")},
-                                      "param_dtype": dtype})
+    write_manifest(path, cfg, extra={**manifest_records(manifest), "param_dtype": dtype})
 
 
 def load_bundle(path: str | os.PathLike | None, preset: str, overrides: tuple[str, ...] | list[str] = ()

@@ -154,7 +154,7 @@ def update_bundle_manifest(out: str, preset: str, overrides: Sequence[str] = (),
     ``trained`` into ``out`` (its folder name, saved in float32) is cast to that dtype too."""
     import json
 
-    from dreamsteer_jax.bundle import COMPONENTS, write_manifest
+    from dreamsteer_jax.bundle import COMPONENTS, manifest_records, write_manifest
 
     earlier: tuple[str, ...] = ()
     kept: dict = {}  # what an earlier manifest recorded besides the config (provenance, param_dtype)
@@ -163,10 +163,10 @@ def update_bundle_manifest(out: str, preset: str, overrides: Sequence[str] = (),
         old = json.loads(path.read_text())
         if old.get("preset") == preset:
             earlier = tuple(old.get("config", {}).get("overrides", ()))
-            kept = {k: v for k, v in old.items() if k not in ("format_version", "preset", "config", "components")}
+            kept = manifest_records(old)
     merged = (*earlier, *(o for o in overrides if o not in earlier))
     cfg = get_config(preset, merged)
-    dtype = _stored_dtype(out)
+    dtype = kept.get("param_dtype", "float32")  # the manifest was read above: no second read
     if trained is not None and dtype != "float32":
         import jax.numpy as jnp
 
