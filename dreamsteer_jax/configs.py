@@ -37,6 +37,16 @@ class TrainSchedule:
     value: trainer.TrainConfig
     wm_loss: wm_losses.WMLossConfig
     wm_window: int = 8  # frames per world-model training window
+    # Label-only reset scenes of the policy data's task co-trained through the policy's
+    # localisation head (data.scenes; needs policy.target_loss_weight > 0), and how many per step
+    policy_scenes: int = 0
+    policy_scene_batch: int = 64
+
+    def __post_init__(self):
+        if self.policy_scenes < 0:
+            raise ValueError(f"TrainSchedule.policy_scenes: expected >= 0, got {self.policy_scenes}")
+        if self.policy_scene_batch < 1:
+            raise ValueError(f"TrainSchedule.policy_scene_batch: expected >= 1, got {self.policy_scene_batch}")
 
 
 @dataclasses.dataclass(frozen=True)

@@ -7,6 +7,7 @@ import pytest
 
 from dreamsteer_jax.data.loader import WindowLoader
 from dreamsteer_jax.data.shards import ShardWriter, read_manifest
+from dreamsteer_jax.types import VIEWS
 
 
 def _episodes(n, t, lengths, v=2, hw=8, seed=0):
@@ -154,3 +155,23 @@ def test_generated_sim_data_records_the_target_grasp_point(tmp_path):
     env = make_env("policy_train", "tiny")
     reset = env.reset(jax.random.split(jax.random.key(3), 2)[0])  # the episode's key, as generate splits it
     np.testing.assert_allclose(first, np.asarray(env.privileged(reset).grasp_point), atol=1e-5)
+
+
+def test_label_only_scenes_are_reset_renders_with_their_grasp_points():
+    import jax
+
+    from dreamsteer_jax.data.scenes import render_scenes
+    from dreamsteer_jax.sim.env import make_env
+
+    env = make_env("policy_train", "tiny")
+    scenes = render_scenes(env, 3, seed=3, batch=2, progress=False)  # 2 batches, the last one wraps
+    size = env.cfg.render.height
+    assert scenes["images"].shape == (3, len(VIEWS), size, size, 3) and scenes["view_mask"].shape == (3, len(VIEWS))
+    assert scenes["images"].dtype == np.uint8 and scenes["target_pos"].shape == (3, 3)
+    key = jax.random.split(jax.random.fold_in(jax.random.key(3), 1), 3)[2]
+    reset = env.reset(key)
+    np.testing.assert_allclose(scenes["target_pos"][2], np.asarray(env.privileged(reset).grasp_point), atol=1e-5)
+    np.testing.assert_array_equal(scenes["images"][2], np.asarray(env.observe(reset).images))
+    assert scenes["instruction"][2] == env.instruction(reset)
+    with pytest.raises(ValueError, match="count and batch must be >= 1"):
+        render_scenes(env, 0)

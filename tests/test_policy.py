@@ -11,6 +11,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from hypothesis.extra import numpy as hnp
 
+from dreamsteer_jax.data.scenes import SceneBatches
 from dreamsteer_jax.models import policy as P
 from dreamsteer_jax.models import text
 from dreamsteer_jax.train import policy_train as PT
@@ -224,6 +225,34 @@ def test_auxiliary_target_head_learns_and_leaves_sampling_alone():
         PT.policy_loss(with_head, jax.tree.map(jnp.asarray, ex0), jax.random.key(0))
     with pytest.raises(ValueError, match="PolicyConfig.target_loss_weight"):
         dataclasses.replace(CFG, target_loss_weight=-1.0)
+
+
+def test_label_only_scenes_train_the_localisation_head():
+    """``scene_batch``: label-only scenes (no chunk, no proprio) enter the localisation loss of
+    every step (their own metric falls as the head learns them) and need the head."""
+    cfg = dataclasses.replace(CFG, target_loss_weight=1.0)
+    raw = PT.fake_batch(8, H + 1, seed=0)
+    colours = np.array([PT._COLORS[i.split()[3]] for i in raw["instruction"]])
+    hit = np.all(raw["images"][:, 0, 0] == colours[:, None, None], axis=-1)
+    ys, xs = [np.array([np.nonzero(m)[k].mean() for m in hit]) for k in (0, 1)]
+    target = np.stack([xs / 32, ys / 32, np.zeros_like(xs)], -1).astype(np.float32)
+    raw["target_pos"] = np.repeat(target[:, None], H + 1, 1)
+    scenes = dict(images=raw["images"][:, 0], view_mask=raw["view_mask"][:, 0], target_pos=target,
+                  instruction=raw["instruction"])
+    batches = SceneBatches(scenes, batch_size=4, seed=1)
+    np.testing.assert_array_equal(batches(3)["target_pos"], batches(3)["target_pos"])
+    tcfg = trainer.TrainConfig(steps=120, batch_size=8, lr=3e-3, warmup_steps=10, weight_decay=0.0, log_every=20,
+                               ckpt_every=10_000)
+    _, history = PT.train_policy(cfg, lambda step: raw, tcfg, None, stats_batches=1, progress=False,
+                                 scene_batch=batches)
+    scene = [row["scene_target_mse"] for row in history]
+    assert scene[-1] < 0.3 * scene[0], scene
+    with pytest.raises(ValueError, match="set policy.target_loss_weight > 0"):
+        PT.train_policy(CFG, lambda step: raw, tcfg, None, progress=False, scene_batch=batches)
+    with pytest.raises(ValueError, match=r"SceneBatches.batch_size: expected in \[1, 8\]"):
+        SceneBatches(scenes, batch_size=9)
+    with pytest.raises(KeyError, match="missing fields \\['target_pos'\\]"):
+        SceneBatches({k: v for k, v in scenes.items() if k != "target_pos"}, batch_size=2)
 
 
 def test_stats_are_stored_with_the_params(overfit):

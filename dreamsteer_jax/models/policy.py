@@ -43,6 +43,9 @@ policy that reaches mostly for the average object position (``experiments/policy
 ``target_response_slope``: 0.26 against the demos' 1.02). Measured so far it does not fix that
 at 128 demos (slope 0.43, the head itself no better than the mean position), since 128 demos
 hold only 128 object placements (``experiments/encoder_localization.py``); off in the presets.
+``localization_loss`` gives the head label-only scenes (``data.scenes``: reset + render, many
+more placements than demonstrations; ``TrainSchedule.policy_scenes``), co-trained with the
+demonstrations.
 
 Action expert: the H+1 chunk tokens (linear of the noisy normalised chunk, mixed with a
 sinusoidal flow-time embedding by an MLP as in pi0, plus learned positions) go through
@@ -74,7 +77,7 @@ import chex
 import jax
 import jax.numpy as jnp
 from flax import nnx
-from jaxtyping import Array, Bool, Float, Int, PRNGKeyArray
+from jaxtyping import Array, Bool, Float, Int, PRNGKeyArray, UInt8
 
 from dreamsteer_jax.checks import check_array
 from dreamsteer_jax.models import FunctionalModel
@@ -317,10 +320,7 @@ class FlowPolicyModel(nnx.Module):
     def _encode(self, obs: Observation, tokens: Int[Array, "L"]) -> tuple[PolicyContext, Float[Array, "V D"]]:
         """``encode`` and the view features it started from (the auxiliary head reads them)."""
         check_observation(obs, self.cfg)
-        text_lib.check_tokens(tokens, self.cfg.text)
-        e = self.text(tokens)
-        cond = e if self.cfg.film else None
-        features, grids = jax.vmap(lambda img: self.vision.features(img, cond))(obs.images)
+        e, features, grids = self._view_features(obs.images, tokens)
         proprio = (proprio_vector(obs) - self.proprio_mean[...]) / self.proprio_std[...]
         views = features + self.view_embed[...]
         ctx = jnp.concatenate([views, self.proprio_mlp(proprio)[None], self.text_proj(e)[None]])
@@ -334,6 +334,37 @@ class FlowPolicyModel(nnx.Module):
         ctx = self.ctx_norm(ctx)
         keys, values = self.expert.map(lambda block: block.cross_attn.kv(ctx))
         return PolicyContext(keys=keys, values=values, mask=mask), features
+
+    def _view_features(
+        self, images: UInt8[Array, "V h w 3"], tokens: Int[Array, "L"]
+    ) -> tuple[Float[Array, "Dt"], Float[Array, "V D"], Float[Array, "V g g C"]]:
+        """The instruction embedding and each view's (instruction-conditioned) encoder output."""
+        text_lib.check_tokens(tokens, self.cfg.text)
+        e = self.text(tokens)
+        cond = e if self.cfg.film else None
+        features, grids = jax.vmap(lambda img: self.vision.features(img, cond))(images)
+        return e, features, grids
+
+    def _target_mse(
+        self, features: Float[Array, "V D"], view_mask: Bool[Array, "V"], target_pos: Float[Array, "3"]
+    ) -> Float[Array, ""]:
+        """MSE of the auxiliary head's normalised grasp-point regression from the present views."""
+        chex.assert_shape(target_pos, (3,))
+        present = view_mask.astype(features.dtype)[:, None]
+        predicted = self.target_head((features * present).reshape(-1))
+        label = (target_pos.astype(jnp.float32) - jnp.asarray(TARGET_CENTER)) / TARGET_SCALE
+        return jnp.mean(jnp.square(predicted - label))
+
+    def localization_loss(
+        self, images: UInt8[Array, "V h w 3"], view_mask: Bool[Array, "V"], tokens: Int[Array, "L"],
+        target_pos: Float[Array, "3"],
+    ) -> Float[Array, ""]:
+        """The auxiliary head's loss on a label-only scene (no proprio, no chunk: ``data.scenes``);
+        needs ``cfg.target_loss_weight > 0`` (the head exists only then)."""
+        if self.target_head is None:
+            raise ValueError("localization_loss: the policy has no target head; set policy.target_loss_weight > 0")
+        chex.assert_shape(view_mask, (self.cfg.num_views,))
+        return self._target_mse(self._view_features(images, tokens)[1], view_mask, target_pos)
 
     def velocity(self, ctx: PolicyContext, x: Float[Array, "H+1 8"], t: Float[Array, ""]) -> Float[Array, "H+1 8"]:
         """The predicted flow velocity at noisy normalised chunk ``x`` and time ``t``."""
@@ -392,11 +423,7 @@ class FlowPolicyModel(nnx.Module):
         weight = jnp.ones(z.shape).at[0, :7].set(0.0)
         losses = {"flow": (err * weight).sum() / weight.sum()}
         if self.target_head is not None and target_pos is not None:
-            chex.assert_shape(target_pos, (3,))
-            present = obs.view_mask.astype(features.dtype)[:, None]
-            predicted = self.target_head((features * present).reshape(-1))
-            label = (target_pos.astype(jnp.float32) - jnp.asarray(TARGET_CENTER)) / TARGET_SCALE
-            losses["target"] = jnp.mean(jnp.square(predicted - label))
+            losses["target"] = self._target_mse(features, obs.view_mask, target_pos)
         return losses
 
 

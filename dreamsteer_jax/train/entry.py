@@ -117,7 +117,9 @@ def train_component(component: str, preset: str, data: Sequence[str], out: str, 
             labels = ("target_pos",) if cfg.policy.target_loss_weight > 0 else ()
             loader = WindowLoader(data, window=cfg.policy.horizon + 1, batch_size=tc.batch_size, seed=seed,
                                   episode_filter=lambda m: m["kind"] == "noisy_expert", fields=(*STEP_FIELDS, *labels))
-            _, history = train_policy(cfg.policy, batches(loader), tc, run_dir, progress=progress, init=init)
+            scenes = _policy_scenes(cfg, data, seed, progress)
+            _, history = train_policy(cfg.policy, batches(loader), tc, run_dir, progress=progress, init=init,
+                                      scene_batch=scenes)
             _move(run_dir, "model", out, "policy")
         else:
             from dreamsteer_jax.train.value_train import tokenizer_reconstruct, train_value
@@ -130,6 +132,23 @@ def train_component(component: str, preset: str, data: Sequence[str], out: str, 
                                      init=init)
             _move(run_dir, "model", out, "value")
     return history
+
+
+def _policy_scenes(cfg: Config, data: Sequence[str], seed: int, progress: bool):
+    """``cfg.train.policy_scenes`` label-only scenes of the policy data's task as a
+    ``SceneBatches`` (None when 0); the task is the one the first data folder's episodes ran."""
+    if not cfg.train.policy_scenes:
+        return None
+    if cfg.policy.target_loss_weight <= 0:
+        raise ValueError(f"train.policy_scenes={cfg.train.policy_scenes} trains the policy's localisation head; "
+                         "set policy.target_loss_weight > 0")
+    from dreamsteer_jax.data.scenes import SceneBatches, render_scenes
+    from dreamsteer_jax.data.shards import read_manifest
+    from dreamsteer_jax.sim.env import make_env
+
+    task = read_manifest(data[0])["config"]["task"]
+    scenes = render_scenes(make_env(task, cfg.env), cfg.train.policy_scenes, seed=seed, progress=progress)
+    return SceneBatches(scenes, min(cfg.train.policy_scene_batch, cfg.train.policy_scenes), seed=seed)
 
 
 def _move(run_dir: str, name: str, out: str, dest: str | None = None) -> None:

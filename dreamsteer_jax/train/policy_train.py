@@ -168,6 +168,18 @@ def policy_examples(raw: Mapping[str, np.ndarray], tokenizer: text_lib.Tokenizer
     return ex
 
 
+def scene_examples(scenes: Mapping[str, np.ndarray], tokenizer: text_lib.Tokenizer) -> dict[str, np.ndarray]:
+    """A batch of label-only scenes (``data.scenes.SceneBatches``) -> the ``scene_*`` keys
+    ``policy_loss`` reads: ``scene_images [S,V,h,w,3]``, ``scene_view_mask [S,V]``,
+    ``scene_tokens int32[S,L]``, ``scene_target_pos f32[S,3]``."""
+    return {
+        "scene_images": np.asarray(scenes["images"]),
+        "scene_view_mask": np.asarray(scenes["view_mask"], bool),
+        "scene_tokens": tokenizer.encode_batch(list(scenes["instruction"]))[0],
+        "scene_target_pos": np.asarray(scenes["target_pos"], np.float32),
+    }
+
+
 def observation_of(batch: Mapping[str, jax.Array]) -> Observation:
     """The (batched) ``Observation`` inside an examples dict."""
     return Observation(**{k: batch[k] for k in _OBS_FIELDS})
@@ -195,7 +207,8 @@ def action_stats(examples: list[Mapping[str, np.ndarray]]) -> dict[str, np.ndarr
 def policy_loss(model: FlowPolicyModel, batch: Mapping[str, jax.Array], rng: jax.Array) -> tuple[jax.Array, dict]:
     """``trainer.LossFn``: weighted mean flow-matching loss over the examples, plus
     ``cfg.target_loss_weight`` times the auxiliary grasp-point MSE when the model has that head
-    (the examples must then carry ``target_pos``)."""
+    (the examples must then carry ``target_pos``), averaged over the demonstration frames and,
+    when the batch carries ``scene_*`` keys (``scene_examples``), the label-only scenes."""
     n = batch["chunk"].shape[0]
     aux = model.cfg.target_loss_weight > 0
     if aux and "target_pos" not in batch:
@@ -212,8 +225,17 @@ def policy_loss(model: FlowPolicyModel, batch: Mapping[str, jax.Array], rng: jax
     metrics = {"flow_mse": mean["flow"]}
     loss = mean["flow"]
     if aux:
-        metrics["target_mse"] = mean["target"]
-        loss = loss + model.cfg.target_loss_weight * mean["target"]
+        metrics["target_mse"] = target = mean["target"]
+        if "scene_images" in batch:
+            scene = vmap_module(model, lambda m, *x: m.localization_loss(*x), batch["scene_images"],
+                                batch["scene_view_mask"], batch["scene_tokens"], batch["scene_target_pos"]).mean()
+            metrics["scene_target_mse"] = scene
+            s = batch["scene_images"].shape[0]
+            target = (w.sum() * target + s * scene) / jnp.maximum(w.sum() + s, 1.0)
+        loss = loss + model.cfg.target_loss_weight * target
+    elif "scene_images" in batch:
+        raise ValueError("policy_loss: label-only scenes (scene_* keys) train only the localisation head; "
+                         "set policy.target_loss_weight > 0")
     return loss, metrics
 
 
@@ -236,6 +258,7 @@ def train_policy(
     stats_batches: int = 4,
     progress: bool = True,
     init: FlowPolicyModel | None = None,
+    scene_batch: Callable[[int], Mapping[str, np.ndarray]] | None = None,
 ) -> tuple[FlowPolicyModel, list[dict]]:
     """Behaviour cloning through ``trainer.fit``; returns (trained model, metric rows).
 
@@ -244,11 +267,18 @@ def train_policy(
     ``out_dir`` the final parameters are also saved to ``out_dir/model`` (``checkpoint.save_model``).
     ``init``: a trained policy to continue from (warm start; its normalisation statistics are
     kept, since its weights were fit to them) instead of a fresh one.
+    ``scene_batch(step)``: label-only scenes (``data.scenes.SceneBatches``) added to every step's
+    localisation loss (needs ``cfg.target_loss_weight > 0``).
     """
+    if scene_batch is not None and cfg.target_loss_weight <= 0:
+        raise ValueError("train_policy: scene_batch trains the localisation head; set policy.target_loss_weight > 0")
     tokenizer = text_lib.Tokenizer.from_config(cfg.text)
 
     def examples(step: int) -> dict[str, np.ndarray]:
-        return policy_examples(get_batch(step), tokenizer, cfg.horizon)
+        ex = policy_examples(get_batch(step), tokenizer, cfg.horizon)
+        if scene_batch is not None:
+            ex.update(scene_examples(scene_batch(step), tokenizer))
+        return ex
 
     if init is None:
         model = FlowPolicyModel(cfg, rngs=nnx.Rngs(train_cfg.seed))
@@ -270,5 +300,6 @@ __all__ = [
     "observation_of",
     "policy_examples",
     "policy_loss",
+    "scene_examples",
     "train_policy",
 ]
