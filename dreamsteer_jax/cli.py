@@ -72,8 +72,10 @@ def train(model: tyro.conf.Positional[Model], preset: Preset = "tiny", data: tup
 
 def eval(method: Method = "full", task: str = "heldout_ood", trials: int = 16, preset: Preset = "tiny",  # noqa: A001
          checkpoints: Optional[str] = None, seed: int = 0, num_samples: int = 5, json: bool = False,
-         out: Optional[str] = None) -> None:
-    """Closed-loop episodes of one method on one task; per-object success with Wilson CIs."""
+         out: Optional[str] = None, override: tuple[str, ...] = ()) -> None:
+    """Closed-loop episodes of one method on one task; per-object success with Wilson CIs.
+    ``--override path=value ...`` edits the bundle's config for this run, e.g.
+    ``--override steer.primitive_displacement=0.05 execute_steps=3`` (model fields are refused)."""
     if trials < 1:
         raise ValueError(f"eval --trials: expected >= 1, got {trials}")
     if num_samples < 1:
@@ -82,7 +84,7 @@ def eval(method: Method = "full", task: str = "heldout_ood", trials: int = 16, p
     from dreamsteer_jax.eval.report import print_rate_table
 
     result = evaluate_method(method=method, task=task, trials=trials, preset=preset, checkpoints=checkpoints,
-                             seed=seed, num_samples=num_samples, out=out)
+                             seed=seed, num_samples=num_samples, out=out, overrides=override)
     if json:
         print(json_lib.dumps(result, indent=1))
     else:

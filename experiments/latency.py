@@ -79,7 +79,7 @@ def stage_rows(args: Args, cfg, system, params, env, tokenizer, rows: list[dict]
     from dreamsteer_jax.steer.candidates import build_candidates, gripper_command_of
     from dreamsteer_jax.steer.selectors import select_by_index
 
-    steer_cfg, meth = pl.method_config("full")
+    steer_cfg, meth = pl.method_config("full", cfg.steer)
     state = jax.jit(env.reset)(jax.random.key(args.seed))
     obs = jax.jit(env.observe)(state)
     table = instruction_table(env, tokenizer)
@@ -139,7 +139,7 @@ def episode_row(args: Args, cfg, system, params, env, tokenizer, envs: int) -> d
     from dreamsteer_jax.eval.closed_loop import run_episodes
     from dreamsteer_jax.steer import pipeline as pl
 
-    steer_cfg, meth = pl.method_config("full")
+    steer_cfg, meth = pl.method_config("full", cfg.steer)
     run = lambda seed: run_episodes(env, system, params, steer_cfg, cfg.execute_steps, tokenizer, meth,  # noqa: E731
                                     envs, seed=seed, batch=envs)
     t0 = time.perf_counter()

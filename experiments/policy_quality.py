@@ -97,7 +97,7 @@ def main(args: Args) -> None:
     t0 = time.time()
     cfg, system, params = load_bundle(args.checkpoints, args.preset)
     tok = text_lib.Tokenizer.from_config(cfg.policy.text)
-    steer_cfg, meth = method_config("policy", max_samples=args.num_samples)
+    steer_cfg, meth = method_config("policy", cfg.steer, max_samples=args.num_samples)
     rows, spread = [], {}
     for i, task in enumerate(args.tasks):
         env = make_env(task, cfg.env)

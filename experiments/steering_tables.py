@@ -69,9 +69,9 @@ def run_table(env, system, params, cfg, tokenizer, methods, episodes_per_object,
 
     from dreamsteer_jax.eval.closed_loop import run_episodes
     from dreamsteer_jax.eval.metrics import rate_row
-    from dreamsteer_jax.steer.pipeline import SteerConfig, method
+    from dreamsteer_jax.steer.pipeline import method
 
-    steer_cfg = SteerConfig(scorer=scorer, max_samples=max_samples)
+    steer_cfg = dataclasses.replace(cfg.steer, scorer=scorer, max_samples=max_samples)
     objects = list(episodes_per_object)
     rng_index = np.concatenate([episodes_per_object[o] for o in objects])
     object_of = np.concatenate([[o] * len(episodes_per_object[o]) for o in objects])
@@ -183,13 +183,13 @@ def main(args: Args) -> None:
         env = make_env("heldout_ood", cfg.env)
         eps = pick_episodes(env, args.seed + 2, args.k_trials, [args.k_object])
         from dreamsteer_jax.eval.closed_loop import run_episodes
-        from dreamsteer_jax.steer.pipeline import SteerConfig, method
+        from dreamsteer_jax.steer.pipeline import method
 
         kmax = max(args.ks)
         rows = []
         idx = eps[args.k_object]
         for k in args.ks:  # one compile (max_samples = kmax); the live K is traced
-            res = run_episodes(env, system, params, SteerConfig(max_samples=kmax), cfg.execute_steps, tok,
+            res = run_episodes(env, system, params, dataclasses.replace(cfg.steer, max_samples=kmax), cfg.execute_steps, tok,
                                method("full")[1], len(idx), seed=args.seed + 2, num_samples=k, batch=args.batch,
                                rng_index=idx)
             rows.append({"method": "full", "object": args.k_object, "k": k, **rate_row(int(res.success.sum()), len(idx))})

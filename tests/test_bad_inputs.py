@@ -642,3 +642,22 @@ def test_cli_eval_with_a_bundle_of_another_preset_or_an_unknown_task(bundle_dir)
         cli_main(["eval", "--preset", "sim", "--checkpoints", str(bundle_dir)])
     with pytest.raises(KeyError, match=r"unknown task 'nope'; valid tasks: policy_train"):
         cli_main(["eval", "--preset", "tiny", "--checkpoints", str(bundle_dir), "--task", "nope"])
+
+
+def test_cli_eval_overrides_reach_the_steering_step_and_model_fields_are_refused(bundle_dir, monkeypatch):
+    from dreamsteer_jax.eval import closed_loop
+
+    class Captured(Exception):
+        pass
+
+    def capture(env, system, params, steer_cfg, execute_steps, *args, **kwargs):
+        raise Captured(steer_cfg, execute_steps)
+
+    monkeypatch.setattr(closed_loop, "run_episodes", capture)
+    with pytest.raises(Captured) as e:
+        cli_main(["eval", "--preset", "tiny", "--checkpoints", str(bundle_dir), "--method", "primitives+steer",
+                  "--override", "steer.primitive_displacement=0.05", "execute_steps=3"])
+    steer_cfg, execute_steps = e.value.args
+    assert steer_cfg.primitive_displacement == 0.05 and execute_steps == 3 and steer_cfg.scorer == "world_model"
+    with pytest.raises(ValueError, match=r"config.vision.blocks: bundle has 1, preset has 2"):
+        cli_main(["eval", "--preset", "tiny", "--checkpoints", str(bundle_dir), "--override", "vision.blocks=2"])

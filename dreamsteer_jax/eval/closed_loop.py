@@ -162,14 +162,17 @@ def summarize(env, result: EpisodeResult, metric: str = "success") -> dict[str, 
 
 
 def evaluate_method(method: str, task: str, trials: int, preset: str, checkpoints: str | None = None, seed: int = 0,
-                    num_samples: int = 5, out: str | None = None, batch: int = 256) -> dict[str, Any]:
-    """``dreamsteer eval``: loads the bundle, runs ``trials`` episodes of ``method`` on ``task``."""
+                    num_samples: int = 5, out: str | None = None, batch: int = 256,
+                    overrides: tuple[str, ...] = ()) -> dict[str, Any]:
+    """``dreamsteer eval``: loads the bundle, runs ``trials`` episodes of ``method`` on ``task``.
+    ``overrides``: "path=value" edits applied on top of the bundle's config (``bundle.load_bundle``;
+    e.g. "steer.primitive_displacement=0.05", "execute_steps=3"; model fields are refused)."""
     from dreamsteer_jax.bundle import load_bundle
     from dreamsteer_jax.sim.env import make_env
     from dreamsteer_jax.steer.pipeline import method_config
 
-    cfg, system, params = load_bundle(checkpoints, preset)
-    steer_cfg, meth = method_config(method, max_samples=max(num_samples, 1))
+    cfg, system, params = load_bundle(checkpoints, preset, overrides)
+    steer_cfg, meth = method_config(method, cfg.steer, max_samples=max(num_samples, 1))
     env = make_env(task, cfg.env)
     tokenizer = text_lib.Tokenizer.from_config(cfg.policy.text)
     t0 = time.time()

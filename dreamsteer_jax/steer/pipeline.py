@@ -111,10 +111,11 @@ def method(name: str) -> tuple[str, Method]:
     )
 
 
-def method_config(name: str, **overrides) -> tuple[SteerConfig, Method]:
-    """A config whose scorer serves ``name``, and the method's flags."""
+def method_config(name: str, base: SteerConfig | None = None, **overrides) -> tuple[SteerConfig, Method]:
+    """``base`` (a run's ``Config.steer``; default ``SteerConfig()``) with the scorer that serves
+    ``name`` and ``overrides``, and the method's flags."""
     scorer, flags = method(name)
-    return SteerConfig(**{"scorer": scorer, **overrides}), flags
+    return dataclasses.replace(base or SteerConfig(), **{"scorer": scorer, **overrides}), flags
 
 
 def stack_methods(methods: list[Method]) -> Method:
