@@ -106,6 +106,7 @@ _TRAIN = {
         value=_tc(steps=2500, batch_size=64, lr=3e-4, warmup_steps=100, log_every=50, ckpt_every=1000),
         wm_loss=wm_losses.WMLossConfig(h_rollout=4, tf_only_steps=800, ramp_steps=800, max_open_loop_fraction=0.5),
         wm_window=8,
+        policy_scenes=8192, policy_scene_batch=32,  # the shipped policy's (results/cpu/README.md)
     ),
     "paper": TrainSchedule(
         tokenizer=trainer.PRESETS["paper"], world_model=trainer.PRESETS["paper"], policy=trainer.PRESETS["paper"],

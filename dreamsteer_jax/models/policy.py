@@ -38,14 +38,15 @@ Auxiliary localisation (training only, ``target_loss_weight > 0``): an MLP head 
 (instruction-conditioned) view features and regresses the named object's grasp point
 (``(p - TARGET_CENTER) / TARGET_SCALE``, from the privileged ``target_pos`` data field), meant to
 teach the encoder where the named object is, as pi0's pretrained vision-language backbone brings
-that knowledge. Sampling never uses the head. Why: behaviour cloning from 128 demos learns a
-policy that reaches mostly for the average object position (``experiments/policy_fit.py``'s
-``target_response_slope``: 0.26 against the demos' 1.02). Measured so far it does not fix that
-at 128 demos (slope 0.43, the head itself no better than the mean position), since 128 demos
-hold only 128 object placements (``experiments/encoder_localization.py``); off in the presets.
-``localization_loss`` gives the head label-only scenes (``data.scenes``: reset + render, many
-more placements than demonstrations; ``TrainSchedule.policy_scenes``), co-trained with the
-demonstrations.
+that knowledge. Sampling never uses the head. Why: behaviour cloning alone learns a policy that
+reaches mostly for the average object position (``experiments/policy_fit.py``'s
+``target_response_slope``: 0.26 at 128 demos, 0.35 at 512, against the demos' 1.02), since N
+demos hold only N object placements (``experiments/encoder_localization.py``); the head on the
+demo frames alone does not fix it (slope 0.43 at 128 demos). ``localization_loss`` gives the head
+label-only scenes (``data.scenes``: reset + render, far cheaper than demonstrations;
+``TrainSchedule.policy_scenes``), co-trained with the demonstrations: with 8,192 of them and
+512 demos the slope is 0.92 and closed-loop success in distribution 2 % -> 69 % (48 episodes;
+``results/cpu/README.md``). On in the ``sim`` preset, off in ``tiny``.
 
 Action expert: the H+1 chunk tokens (linear of the noisy normalised chunk, mixed with a
 sinusoidal flow-time embedding by an MLP as in pi0, plus learned positions) go through
@@ -185,6 +186,7 @@ PRESETS: dict[str, PolicyConfig] = {
         num_layers=4,
         num_heads=8,
         text=text_lib.PRESETS["sim"],
+        target_loss_weight=1.0,  # with TrainSchedule.policy_scenes: what lets it localise (module docstring)
     ),
     "paper": PolicyConfig(
         image_size=224,

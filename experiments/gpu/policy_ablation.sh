@@ -1,7 +1,7 @@
 # Policy rebuilds side by side on one GPU, from the same demonstrations (same seed), each with its
 # own config overrides. Each variant: build (policy only, other components from $BASE) ->
 # policy_fit -> policy_quality. Variants are "tag:override,override,..." (default: the preset's
-# policy and the one co-trained on 16,384 label-only scenes through its localisation head):
+# policy, co-trained on label-only scenes through its localisation head, and one without them):
 #
 #   BASE=dreamsteer_jax/checkpoints/sim bash experiments/gpu/policy_ablation.sh    # carry .whl
 #   BASE=... bash experiments/gpu/policy_ablation.sh pooled: grid:policy.view_tokens=grid
@@ -27,7 +27,7 @@ run() {
     --results "$R" 2>&1 | grep -v -e warp -e 'it/s]' -e 's/it]' > "$R/quality.log"
 }
 specs=("$@")
-[ ${#specs[@]} -eq 0 ] && specs=(pooled: scenes:policy.target_loss_weight=1.0,train.policy_scenes=16384)
+[ ${#specs[@]} -eq 0 ] && specs=(scenes: plain:policy.target_loss_weight=0.0,train.policy_scenes=0)
 for spec in "${specs[@]}"; do
   overrides=${spec#*:}
   run "${spec%%:*}" ${overrides:+--override ${overrides//,/ }} &
