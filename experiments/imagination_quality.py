@@ -45,7 +45,6 @@ def main(args: Args) -> None:
     from dreamsteer_jax.eval.report import run_meta, write_results
     from dreamsteer_jax.models import text as text_lib
     from dreamsteer_jax.sim.env import make_env
-    from dreamsteer_jax.steer.pipeline import SteerConfig
     from dreamsteer_jax.train.tokenizer_train import evaluate_psnr
     from dreamsteer_jax.train.value_train import pairwise_ranking_accuracy
 
@@ -53,7 +52,7 @@ def main(args: Args) -> None:
     cfg, system, params = load_bundle(args.checkpoints, args.preset)
     env = make_env(args.task, cfg.env)
     table = jnp.asarray(instruction_table(env, text_lib.Tokenizer.from_config(cfg.policy.text)))
-    probe = jax.jit(jax.vmap(make_probe(env, system, SteerConfig()), in_axes=(None, 0, 0, 0)))
+    probe = jax.jit(jax.vmap(make_probe(env, system, cfg.steer), in_axes=(None, 0, 0, 0)))
     keys = jax.random.split(jax.random.key(args.seed), 2 * args.states)
     observe = jax.jit(jax.vmap(env.observe))
     advance = np.tile(np.array([0, 15, 30, 45]), args.states // 4 + 1)[: args.states]

@@ -199,16 +199,21 @@ def test_tiny_policy_overfits_demos(overfit):
     assert err < 0.3 * err0 and err < 0.5 * still, (err, err0, still)
 
 
-def test_auxiliary_target_head_learns_and_leaves_sampling_alone():
-    cfg = dataclasses.replace(CFG, target_loss_weight=1.0)
-    raw = PT.fake_batch(8, H + 1, seed=0)
-    # the label: where the named cube is drawn (view 0 in fake_batch), read off its colour
-    ex0 = PT.policy_examples(raw, TOK, H)
+def named_cube_position(raw) -> np.ndarray:
+    """f32[B, 3]: where fake_batch draws the named cube in view 0 at window step 0 (read off its
+    colour), as (x, y) in [0, 1) and z = 0: a label the localisation head can learn."""
     colours = np.array([PT._COLORS[i.split()[3]] for i in raw["instruction"]])
     hit = np.all(raw["images"][:, 0, 0] == colours[:, None, None], axis=-1)  # [B, h, w]
     ys, xs = [np.array([np.nonzero(m)[k].mean() for m in hit]) for k in (0, 1)]
-    raw["target_pos"] = np.repeat(np.stack([xs / 32, ys / 32, np.zeros_like(xs)], -1)[:, None], H + 1, 1)
-    raw["target_pos"] = raw["target_pos"].astype(np.float32)
+    size = raw["images"].shape[-2]
+    return np.stack([xs / size, ys / size, np.zeros_like(xs)], -1).astype(np.float32)
+
+
+def test_auxiliary_target_head_learns_and_leaves_sampling_alone():
+    cfg = dataclasses.replace(CFG, target_loss_weight=1.0)
+    raw = PT.fake_batch(8, H + 1, seed=0)
+    ex0 = PT.policy_examples(raw, TOK, H)
+    raw["target_pos"] = np.repeat(named_cube_position(raw)[:, None], H + 1, 1)
     tcfg = trainer.TrainConfig(steps=120, batch_size=8, lr=3e-3, warmup_steps=10, weight_decay=0.0, log_every=20,
                                ckpt_every=10_000)
     model, history = PT.train_policy(cfg, lambda step: raw, tcfg, None, stats_batches=1, progress=False)
@@ -232,10 +237,7 @@ def test_label_only_scenes_train_the_localisation_head():
     every step (their own metric falls as the head learns them) and need the head."""
     cfg = dataclasses.replace(CFG, target_loss_weight=1.0)
     raw = PT.fake_batch(8, H + 1, seed=0)
-    colours = np.array([PT._COLORS[i.split()[3]] for i in raw["instruction"]])
-    hit = np.all(raw["images"][:, 0, 0] == colours[:, None, None], axis=-1)
-    ys, xs = [np.array([np.nonzero(m)[k].mean() for m in hit]) for k in (0, 1)]
-    target = np.stack([xs / 32, ys / 32, np.zeros_like(xs)], -1).astype(np.float32)
+    target = named_cube_position(raw)
     raw["target_pos"] = np.repeat(target[:, None], H + 1, 1)
     scenes = dict(images=raw["images"][:, 0], view_mask=raw["view_mask"][:, 0], target_pos=target,
                   instruction=raw["instruction"])
