@@ -45,8 +45,8 @@ demos hold only N object placements (``experiments/encoder_localization.py``); t
 demo frames alone does not fix it (slope 0.43 at 128 demos). ``localization_loss`` gives the head
 label-only scenes (``data.scenes``: reset + render, far cheaper than demonstrations;
 ``TrainSchedule.policy_scenes``), co-trained with the demonstrations: with 8,192 of them and
-512 demos the slope is 0.92 and closed-loop success in distribution 2 % -> 69 % (48 episodes;
-``results/cpu/README.md``). On in the ``sim`` preset, off in ``tiny``.
+512 demos the slope is 0.92 and closed-loop success in distribution 1 % -> 58 % (200 episodes;
+``results/policy_quality.md``, ``results/cpu/README.md``). On in the ``sim`` preset, off in ``tiny``.
 
 Action expert: the H+1 chunk tokens (linear of the noisy normalised chunk, mixed with a
 sinusoidal flow-time embedding by an MLP as in pi0, plus learned positions) go through
