@@ -661,3 +661,23 @@ def test_cli_eval_overrides_reach_the_steering_step_and_model_fields_are_refused
     assert steer_cfg.primitive_displacement == 0.05 and execute_steps == 3 and steer_cfg.scorer == "world_model"
     with pytest.raises(ValueError, match=r"config.vision.blocks: bundle has 1, preset has 2"):
         cli_main(["eval", "--preset", "tiny", "--checkpoints", str(bundle_dir), "--override", "vision.blocks=2"])
+
+
+def test_label_only_scenes_need_a_simulated_task_and_the_localisation_head(tmp_path):
+    import json
+
+    from dreamsteer_jax.data.shards import FORMAT_VERSION
+    from dreamsteer_jax.train import entry
+
+    imported = tmp_path / "imported"
+    imported.mkdir()
+    (imported / "manifest.json").write_text(json.dumps({"format_version": FORMAT_VERSION, "config": {"source": "import"}}))
+    cfg = get_config("tiny", ["policy.target_loss_weight=1.0", "train.policy_scenes=4"])
+    with pytest.raises(ValueError, match=r"train.policy_scenes=4: .* records task None .*set train.policy_scenes=0"):
+        entry._policy_scenes(cfg, [str(imported)], seed=0, progress=False)
+    with pytest.raises(ValueError, match=r"train.policy_scenes=4 trains the policy's localisation head; "
+                                         r"set policy.target_loss_weight > 0"):
+        entry._policy_scenes(get_config("tiny", ["train.policy_scenes=4"]), [str(imported)], seed=0, progress=False)
+    assert entry._policy_scenes(get_config("tiny"), [str(imported)], seed=0, progress=False) is None
+    with pytest.raises(ValueError, match=r"TrainSchedule.policy_scenes: expected >= 0, got -1"):
+        get_config("tiny", ["train.policy_scenes=-1"])

@@ -145,8 +145,13 @@ def _policy_scenes(cfg: Config, data: Sequence[str], seed: int, progress: bool):
     from dreamsteer_jax.data.scenes import SceneBatches, render_scenes
     from dreamsteer_jax.data.shards import read_manifest
     from dreamsteer_jax.sim.env import make_env
+    from dreamsteer_jax.sim.tasks import task_names
 
-    task = read_manifest(data[0])["config"]["task"]
+    task = read_manifest(data[0]).get("config", {}).get("task")
+    if task not in task_names():
+        raise ValueError(f"train.policy_scenes={cfg.train.policy_scenes}: label-only scenes are rendered from the "
+                         f"simulated task the data ran, but {data[0]} records task {task!r} (not one of "
+                         f"{task_names()}); set train.policy_scenes=0 for data from elsewhere")
     scenes = render_scenes(make_env(task, cfg.env), cfg.train.policy_scenes, seed=seed, progress=progress)
     return SceneBatches(scenes, min(cfg.train.policy_scene_batch, cfg.train.policy_scenes), seed=seed)
 
