@@ -127,7 +127,8 @@ def selection_rows(res) -> list[dict]:
     probed state, averaged. ``best`` is the ceiling (oracle_all's choice), ``policy`` the first
     policy sample (no steering), ``random`` the mean over candidates; ``argmax_real`` scores true
     frames (oracle_world's choice), ``argmax_reconstructed`` true frames through the tokenizer and
-    ``argmax_imagined`` decoded imagination (DreamSteer's)."""
+    ``argmax_imagined`` decoded imagination (DreamSteer's). The ``*_policy_samples`` selectors
+    choose among the policy samples only (the ``policy+steer`` row: steering without primitives)."""
     import numpy as np
 
     from dreamsteer_jax.steer.candidates import SOURCE_PRIMITIVE
@@ -137,6 +138,9 @@ def selection_rows(res) -> list[dict]:
     picks = {"best": gain.argmax(1), "policy": np.zeros(gain.shape[0], int),
              "argmax_real": res["score_real"].argmax(1), "argmax_reconstructed": res["score_reconstructed"].argmax(1),
              "argmax_imagined": res["score_imagined"].argmax(1)}
+    sampled = res["source"] < SOURCE_PRIMITIVE  # [S, C]: the policy's candidates
+    for name, score in (("best", gain), ("argmax_real", res["score_real"]), ("argmax_imagined", res["score_imagined"])):
+        picks[f"{name}_policy_samples"] = np.where(sampled, score, -np.inf).argmax(1)
     out = [{"metric": "selection_gain", "selector": "random", "value": float(gain.mean()), "n": int(gain.shape[0])}]
     for name, idx in picks.items():
         out.append({"metric": "selection_gain", "selector": name, "value": float(gain[rows_idx, idx].mean()),

@@ -145,3 +145,21 @@ def test_encoder_localization_runs_and_reports_the_heldout_error(tmp_path):
     assert final["mean_position_error_m"] > 0
     with pytest.raises(ValueError, match="holdout: expected in"):
         el.main(el.Args(preset="tiny", scenes=8, holdout=8, results=str(tmp_path)))
+
+
+def test_offline_selectors_pick_by_their_scores_and_the_policy_sample_ones_skip_primitives():
+    from dreamsteer_jax.steer.candidates import SOURCE_PRIMITIVE
+
+    iq = load_script("experiments/imagination_quality.py")
+    # two states, candidates: 2 policy samples then 2 primitives
+    source = np.array([[0, 1, SOURCE_PRIMITIVE, SOURCE_PRIMITIVE + 1]] * 2)
+    gain = np.array([[0.1, 0.3, 0.9, 0.0], [0.2, 0.0, 0.0, 0.5]])
+    imagined = np.array([[0.0, 1.0, 2.0, 0.0], [1.0, 0.0, 0.0, 3.0]])  # prefers the primitives
+    res = dict(gain=gain, source=source, score_real=gain, score_reconstructed=gain, score_imagined=imagined)
+    rows = {r["selector"]: r for r in iq.selection_rows(res)}
+    assert rows["best"]["value"] == pytest.approx(0.7) and rows["best"]["primitive_rate"] == 1.0
+    assert rows["best_policy_samples"]["value"] == pytest.approx(0.25)  # 0.3 and 0.2
+    assert rows["argmax_imagined"]["value"] == pytest.approx(0.7)
+    assert rows["argmax_imagined_policy_samples"]["value"] == pytest.approx(0.25)
+    assert rows["argmax_imagined_policy_samples"]["primitive_rate"] == 0.0
+    assert rows["policy"]["value"] == pytest.approx(0.15) and rows["random"]["value"] == pytest.approx(gain.mean())
