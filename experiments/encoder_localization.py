@@ -44,6 +44,7 @@ def main(args: Args) -> None:
     from flax import nnx
 
     from dreamsteer_jax.configs import get_config
+    from dreamsteer_jax.data.scenes import render_scenes
     from dreamsteer_jax.eval.report import run_meta, write_results
     from dreamsteer_jax.models.encoders import MLP, ConvEncoder
     from dreamsteer_jax.sim.env import make_env
@@ -55,15 +56,8 @@ def main(args: Args) -> None:
     pc = cfg.policy
     env = make_env(args.task, cfg.env)
 
-    def scene(rng):
-        state = env.reset(rng)
-        return env.observe(state).images, env.privileged(state).grasp_point[:2]
-
-    render = jax.jit(jax.vmap(scene))
-    keys = jax.random.split(jax.random.key(args.seed), args.scenes)
-    parts = [jax.device_get(render(keys[i:i + 64])) for i in range(0, args.scenes, 64)]  # MJX resets: 64 at a time
-    images = np.concatenate([p[0] for p in parts])
-    xy = np.concatenate([p[1] for p in parts])
+    scenes = render_scenes(env, args.scenes, seed=args.seed)
+    images, xy = scenes["images"], scenes["target_pos"][:, :2]
     n_train = args.scenes - args.holdout
     center, scale = xy[:n_train].mean(0), xy[:n_train].std(0)
     labels = (xy - center) / scale

@@ -188,10 +188,10 @@ def main(args: Args) -> None:
         kmax = max(args.ks)
         rows = []
         idx = eps[args.k_object]
+        steer_cfg = dataclasses.replace(cfg.steer, max_samples=kmax)
         for k in args.ks:  # one compile (max_samples = kmax); the live K is traced
-            res = run_episodes(env, system, params, dataclasses.replace(cfg.steer, max_samples=kmax), cfg.execute_steps, tok,
-                               method("full")[1], len(idx), seed=args.seed + 2, num_samples=k, batch=args.batch,
-                               rng_index=idx)
+            res = run_episodes(env, system, params, steer_cfg, cfg.execute_steps, tok, method("full")[1], len(idx),
+                               seed=args.seed + 2, num_samples=k, batch=args.batch, rng_index=idx)
             rows.append({"method": "full", "object": args.k_object, "k": k, **rate_row(int(res.success.sum()), len(idx))})
             print(rows[-1], flush=True)
             write_results("proposal_count", rows, {str(r["k"]): r["rate"] for r in rows}, meta("proposal_count", t0),

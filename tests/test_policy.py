@@ -242,7 +242,8 @@ def test_label_only_scenes_train_the_localisation_head():
     scenes = dict(images=raw["images"][:, 0], view_mask=raw["view_mask"][:, 0], target_pos=target,
                   instruction=raw["instruction"])
     batches = SceneBatches(scenes, batch_size=4, seed=1)
-    np.testing.assert_array_equal(batches(3)["target_pos"], batches(3)["target_pos"])
+    # deterministic in (seed, step), as a resumed run needs: a fresh sampler repeats the batch
+    np.testing.assert_array_equal(batches(3)["target_pos"], SceneBatches(scenes, 4, seed=1)(3)["target_pos"])
     tcfg = trainer.TrainConfig(steps=120, batch_size=8, lr=3e-3, warmup_steps=10, weight_decay=0.0, log_every=20,
                                ckpt_every=10_000)
     _, history = PT.train_policy(cfg, lambda step: raw, tcfg, None, stats_batches=1, progress=False,

@@ -59,12 +59,17 @@ def _tokenizer_params(cfg: Config, path: str | None, out: str):
     return ModelParams.of(load_component(out, cfg, "tokenizer", _stored_dtype(out)))
 
 
-def _stored_dtype(out: str) -> str:
-    """The parameter dtype ``out/bundle.json`` records (float32 when there is none)."""
+def _existing_manifest(out: str) -> dict:
+    """``out/bundle.json`` as written so far ({} when there is none yet)."""
     import json
 
-    manifest = Path(out) / "bundle.json"
-    return json.loads(manifest.read_text()).get("param_dtype", "float32") if manifest.exists() else "float32"
+    path = Path(out) / "bundle.json"
+    return json.loads(path.read_text()) if path.exists() else {}
+
+
+def _stored_dtype(out: str) -> str:
+    """The parameter dtype ``out/bundle.json`` records (float32 when there is none)."""
+    return _existing_manifest(out).get("param_dtype", "float32")
 
 
 def train_component(component: str, preset: str, data: Sequence[str], out: str, steps: int | None = None,
@@ -176,18 +181,14 @@ def update_bundle_manifest(out: str, preset: str, overrides: Sequence[str] = (),
     ``out`` it is a loadable bundle. The earlier manifest's other records are kept; where it says
     the parameters are stored in a compact dtype (``compact_bundle``), the component just
     ``trained`` into ``out`` (its folder name, saved in float32) is cast to that dtype too."""
-    import json
-
     from dreamsteer_jax.bundle import COMPONENTS, manifest_records, write_manifest
 
     earlier: tuple[str, ...] = ()
     kept: dict = {}  # what an earlier manifest recorded besides the config (provenance, param_dtype)
-    path = Path(out) / "bundle.json"
-    if path.exists():
-        old = json.loads(path.read_text())
-        if old.get("preset") == preset:
-            earlier = tuple(old.get("config", {}).get("overrides", ()))
-            kept = manifest_records(old)
+    old = _existing_manifest(out)
+    if old.get("preset") == preset:
+        earlier = tuple(old.get("config", {}).get("overrides", ()))
+        kept = manifest_records(old)
     merged = (*earlier, *(o for o in overrides if o not in earlier))
     cfg = get_config(preset, merged)
     dtype = kept.get("param_dtype", "float32")  # the manifest was read above: no second read

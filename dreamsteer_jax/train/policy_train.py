@@ -274,15 +274,18 @@ def train_policy(
         raise ValueError("train_policy: scene_batch trains the localisation head; set policy.target_loss_weight > 0")
     tokenizer = text_lib.Tokenizer.from_config(cfg.text)
 
+    def demo_examples(step: int) -> dict[str, np.ndarray]:
+        return policy_examples(get_batch(step), tokenizer, cfg.horizon)
+
     def examples(step: int) -> dict[str, np.ndarray]:
-        ex = policy_examples(get_batch(step), tokenizer, cfg.horizon)
+        ex = demo_examples(step)
         if scene_batch is not None:
             ex.update(scene_examples(scene_batch(step), tokenizer))
         return ex
 
     if init is None:
         model = FlowPolicyModel(cfg, rngs=nnx.Rngs(train_cfg.seed))
-        model.set_stats(**action_stats([examples(i) for i in range(stats_batches)]))
+        model.set_stats(**action_stats([demo_examples(i) for i in range(stats_batches)]))
     else:
         model = init
     model, history = trainer.fit(
