@@ -5,11 +5,15 @@
 From held-out (`heldout_ood`) states along noisy-expert episodes, every steering candidate
 (K=5 policy samples + 8 primitives, H=10) is rolled out both in the true simulator and in the
 world model. Writes:
-  results/wm_quality.json      latent MSE per rollout step 1..10, world model vs copy-last-frame
+  results/wm_quality.json      latent MSE per rollout step 1..10, world model vs copy-last-frame;
+                               action sensitivity: whether each candidate's imagined outcome is
+                               nearest its own true outcome, and how far imagined outcomes spread
+                               apart relative to the true ones
                                (+ wm_quality.png, wm_rollouts.gif: true | imagined, scored view)
   results/value_quality.json   Spearman of value trajectory scores (true frames) with the true
                                progress gain; pairwise ranking accuracy among chunks of one state
-  results/wm_consistency.json  value scores on real vs imagined clips: Pearson r (95% CI), Spearman
+  results/wm_consistency.json  value scores on real vs imagined clips: Pearson r (95% CI), Spearman;
+                               mean scores per candidate source (policy samples, each primitive)
 and the tokenizer's reconstruction PSNR on the held-out frames (in wm_quality's summary).
 """
 
@@ -77,11 +81,14 @@ def main(args: Args) -> None:
         for k in range(h):
             rows.append({"method": name, "metric": "latent_mse", "step": k + 1, "value": float(per_step[:, k].mean()),
                          "std": float(per_step[:, k].std()), "n": int(per_step.shape[0])})
-    wm = {r["step"]: r["value"] for r in rows if r["method"] == "world_model"}
+    sens = action_sensitivity(res)
+    rows += [{"method": "world_model", "metric": k, "step": h, "value": v, "n": n_states * c} for k, v in sens.items()]
+    wm = {r["step"]: r["value"] for r in rows if r["method"] == "world_model" and r["metric"] == "latent_mse"}
     cp = {r["step"]: r["value"] for r in rows if r["method"] == "copy_last"}
     summary = {"latent_mse_world_model": {s: wm[s] for s in (1, 5, 10)},
                "latent_mse_copy_last": {s: cp[s] for s in (1, 5, 10)},
                "ratio_world_model_over_copy_last": {s: wm[s] / cp[s] for s in (1, 5, 10)},
+               **sens, "action_identification_chance": 1.0 / c,
                "tokenizer_psnr_db_heldout": float(np.mean(psnrs)), "states": n_states, "candidates": c}
     write_results("wm_quality", rows, summary, meta("wm_quality"), args.results,
                   columns=["method", "metric", "step", "value", "std", "n"])
@@ -111,6 +118,7 @@ def main(args: Args) -> None:
     r, ci = pearson(s_real, s_imag)
     crows = [{"metric": "pearson", "value": r, "ci95": list(ci), "n": int(s_real.size)},
              {"metric": "spearman", "value": spearman(s_real, s_imag), "n": int(s_real.size)}]
+    crows += scores_by_source(res)
     write_results("wm_consistency", crows, {"pearson": r, "pearson_ci95": list(ci), "spearman": crows[1]["value"],
                                             "paper_pearson": 0.66}, meta("wm_consistency"), args.results)
     for rr in (summary, vrows, crows):
@@ -120,6 +128,37 @@ def main(args: Args) -> None:
         _video(res, args.videos, f"{args.results}/wm_rollouts.gif")
     except ImportError as e:
         print(f"skipped the plot / video: {e}", flush=True)
+
+
+def action_sensitivity(res) -> dict:
+    """Does the imagined outcome depend on the chunk? From the probe's last-frame latent MSEs
+    (``final_mse_*`` [S, C, C]): ``action_identification`` is the fraction of candidates whose
+    imagined last frame is nearer its own true last frame than any other candidate's (chance 1/C:
+    an action-blind model); ``outcome_spread_ratio`` is the mean distance between two candidates'
+    imagined last frames over that between their true ones (0: every chunk imagined alike)."""
+    import numpy as np
+
+    cross = res["final_mse_cross"]
+    s, c, _ = cross.shape
+    off = ~np.eye(c, dtype=bool)
+    return {"action_identification": float((cross.argmin(2) == np.arange(c)).mean()),
+            "outcome_spread_ratio": float(res["final_mse_imagined_pairs"][:, off].mean()
+                                          / res["final_mse_true_pairs"][:, off].mean())}
+
+
+def scores_by_source(res) -> list[dict]:
+    """Mean value scores of true and of imagined clips, and the mean true gain, per candidate
+    source: where imagination flatters or penalises a kind of chunk."""
+    import numpy as np
+
+    from dreamsteer_jax.steer.candidates import SOURCE_PRIMITIVE
+    from dreamsteer_jax.steer.primitives import PRIMITIVE_NAMES
+
+    groups = [("policy_samples", res["source"] < SOURCE_PRIMITIVE)]
+    groups += [(name, res["source"] == SOURCE_PRIMITIVE + i) for i, name in enumerate(PRIMITIVE_NAMES)]
+    return [{"metric": "mean_score_by_source", "source": name, "score_real": float(res["score_real"][m].mean()),
+             "score_imagined": float(res["score_imagined"][m].mean()), "gain": float(res["gain"][m].mean()),
+             "n": int(m.sum())} for name, m in groups]
 
 
 def selection_rows(res) -> list[dict]:

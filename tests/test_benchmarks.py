@@ -163,3 +163,36 @@ def test_offline_selectors_pick_by_their_scores_and_the_policy_sample_ones_skip_
     assert rows["argmax_imagined_policy_samples"]["value"] == pytest.approx(0.25)
     assert rows["argmax_imagined_policy_samples"]["primitive_rate"] == 0.0
     assert rows["policy"]["value"] == pytest.approx(0.15) and rows["random"]["value"] == pytest.approx(gain.mean())
+
+
+def test_action_sensitivity_separates_a_faithful_from_an_action_blind_model():
+    iq = load_script("experiments/imagination_quality.py")
+    rng = np.random.default_rng(0)
+    true_last = rng.normal(size=(3, 5, 4))  # [S, C, features]
+    pair = lambda a, b: ((a[:, :, None] - b[:, None]) ** 2).mean(-1)  # noqa: E731
+    tt = pair(true_last, true_last)
+    faithful = true_last + 0.01 * rng.normal(size=true_last.shape)
+    blind = np.broadcast_to(true_last.mean(1, keepdims=True), true_last.shape)
+    for imagined, ident, spread in ((faithful, 1.0, 1.0), (blind, None, 0.0)):
+        sens = iq.action_sensitivity(dict(final_mse_cross=pair(imagined, true_last), final_mse_true_pairs=tt,
+                                          final_mse_imagined_pairs=pair(imagined, imagined)))
+        assert sens["outcome_spread_ratio"] == pytest.approx(spread, abs=0.05)
+        if ident is not None:
+            assert sens["action_identification"] == ident
+    # the blind model's every candidate matches the same true outcome: one in C is right
+    assert sens["action_identification"] == pytest.approx(1 / 5)
+
+
+def test_scores_by_source_groups_policy_samples_and_each_primitive():
+    from dreamsteer_jax.steer.candidates import SOURCE_PRIMITIVE
+    from dreamsteer_jax.steer.primitives import NUM_PRIMITIVES
+
+    iq = load_script("experiments/imagination_quality.py")
+    source = np.concatenate([[0, 1], SOURCE_PRIMITIVE + np.arange(NUM_PRIMITIVES)])[None].repeat(2, 0)
+    real = np.arange(source.size, dtype=float).reshape(source.shape)
+    rows = {r["source"]: r for r in iq.scores_by_source(dict(source=source, score_real=real, score_imagined=-real,
+                                                             gain=real / 10))}
+    assert rows["policy_samples"]["n"] == 4 and rows["policy_samples"]["score_real"] == pytest.approx(
+        np.mean([0, 1, 10, 11]))
+    assert rows["left"]["n"] == 2 and rows["left"]["score_imagined"] == pytest.approx(-np.mean([4, 14]))
+    assert len(rows) == 1 + NUM_PRIMITIVES

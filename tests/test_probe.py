@@ -51,6 +51,13 @@ def test_shapes_and_sources(probed):
     assert out["real"].shape == out["imagined"].shape == (STATES, c, h, s, s, 3)
     assert out["real"].dtype == out["imagined"].dtype == np.uint8
     assert ((out["source"] >= SOURCE_PRIMITIVE).sum(1) == 8).all()
+    for k in ("final_mse_cross", "final_mse_true_pairs", "final_mse_imagined_pairs"):
+        assert out[k].shape == (STATES, c, c) and np.isfinite(out[k]).all() and (out[k] >= 0).all(), k
+    # the diagonals are the last step's world-model MSE and zero
+    np.testing.assert_allclose(np.diagonal(out["final_mse_cross"], axis1=1, axis2=2), out["mse_world_model"][:, :, -1],
+                               rtol=1e-4, atol=1e-6)
+    for k in ("final_mse_true_pairs", "final_mse_imagined_pairs"):
+        np.testing.assert_allclose(np.diagonal(out[k], axis1=1, axis2=2), 0.0, atol=1e-6)
 
 
 def test_real_scores_and_gain_follow_their_definitions(probed):

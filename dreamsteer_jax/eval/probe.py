@@ -13,6 +13,10 @@ true simulator and in the world model, and returns per candidate and step:
                           (encode -> decode): true dynamics in the decoder's image domain, which
                           separates the world model's errors from the decoder's
   gain            [C]     true privileged progress gain over the chunk
+  final_mse_cross [C, C]  latent MSE between candidate i's imagined LAST frame and candidate j's
+                          true last frame: an action-blind world model has no smaller diagonal
+  final_mse_true_pairs [C, C], final_mse_imagined_pairs [C, C]  the same among true last frames
+                          and among imagined ones (how far the chunks' outcomes spread apart)
   real / imagined [C, H, h, w, 3] frames of the scored view (for videos)
   source, actions [C], [C, H, 7] where each candidate came from and its actions
 
@@ -47,6 +51,8 @@ def make_probe(env, system: SteerSystem, cfg: SteerConfig):
         w = obs.view_mask.astype(jnp.float32)[None, None, :, None, None]
         denom = jnp.sum(w) * z0.shape[-2] * z0.shape[-1]
         mse = lambda a: jnp.sum(((a - z_true) ** 2) * w, axis=(2, 3, 4)) / denom  # noqa: E731
+        pair_mse = lambda a, b: jnp.sum(((a[:, None] - b[None]) ** 2) * w[0], axis=(2, 3, 4)) / denom  # noqa: E731
+        last_hat, last_true = z_hat[:, -1], z_true[:, -1]  # [C, V, P, Dx]
         v = cfg.score_view
         real = images[:, :, v]
         imagined = decode_view(system, params, z_hat, v)
@@ -60,6 +66,8 @@ def make_probe(env, system: SteerSystem, cfg: SteerConfig):
             score_imagined=score(current_decoded, imagined),
             score_reconstructed=score(current_decoded, decode_view(system, params, z_true, v)),
             gain=progress[:, -1] - env.privileged(state).progress, real=real, imagined=imagined,
+            final_mse_cross=pair_mse(last_hat, last_true), final_mse_true_pairs=pair_mse(last_true, last_true),
+            final_mse_imagined_pairs=pair_mse(last_hat, last_hat),
             source=cands.source, actions=cands.actions,
         )
 
