@@ -170,10 +170,14 @@ def main(args: Args) -> None:
 def _trained_steps(manifest: dict, key: str) -> int:
     """Steps the bundle described by ``manifest`` trained component ``key`` (its folder name,
     e.g. ``world_model``) for in total: its own ``steps`` record plus the steps it was warm-started
-    from, else the record of the base it copied the component from (0 when neither says)."""
-    for record in (manifest, manifest.get("base", {})):
+    from, else the record of the base it copied the component from, and so on down the chain of
+    bases (a component copied through several rebuilds is recorded only where it was trained; 0
+    when no record says)."""
+    record = manifest
+    while record:
         if key in record.get("steps", {}):
             return int(record["steps"][key]) + int(record.get("warm_started", {}).get(key, 0))
+        record = record.get("base", {})
     return 0
 
 

@@ -196,3 +196,16 @@ def test_scores_by_source_groups_policy_samples_and_each_primitive():
         np.mean([0, 1, 10, 11]))
     assert rows["left"]["n"] == 2 and rows["left"]["score_imagined"] == pytest.approx(-np.mean([4, 14]))
     assert len(rows) == 1 + NUM_PRIMITIVES
+
+
+def test_warm_start_step_count_follows_the_chain_of_base_bundles():
+    """A component copied through several rebuilds is recorded only in the bundle that trained it
+    (the shipped world model sits three bases down); warm-started steps add up."""
+    bsb = load_script("experiments/build_sim_bundle.py")
+    trained = {"steps": {"world_model": 600, "policy": 1500}}
+    chain = {"steps": {"policy": 2283}, "base": {"steps": {"policy": 1800}, "base": trained}}
+    assert bsb._trained_steps(chain, "world_model") == 600
+    assert bsb._trained_steps(chain, "policy") == 2283
+    warm = {"steps": {"world_model": 310}, "warm_started": {"world_model": 600}, "base": chain}
+    assert bsb._trained_steps(warm, "world_model") == 910
+    assert bsb._trained_steps(chain, "value") == 0
