@@ -196,7 +196,7 @@ def _plot(rows, path):
 
     fig, ax = plt.subplots(figsize=(5, 3.2))
     for name in ("world_model", "copy_last"):
-        rs = [r for r in rows if r["method"] == name]
+        rs = [r for r in rows if r["method"] == name and r["metric"] == "latent_mse"]
         ax.errorbar([r["step"] for r in rs], [r["value"] for r in rs], yerr=[r["std"] for r in rs], label=name,
                     capsize=2, marker="o", ms=3)
     ax.set_xlabel("rollout step")
