@@ -139,7 +139,7 @@ def action_sensitivity(res) -> dict:
     import numpy as np
 
     cross = res["final_mse_cross"]
-    s, c, _ = cross.shape
+    c = cross.shape[1]
     off = ~np.eye(c, dtype=bool)
     return {"action_identification": float((cross.argmin(2) == np.arange(c)).mean()),
             "outcome_spread_ratio": float(res["final_mse_imagined_pairs"][:, off].mean()
@@ -151,14 +151,11 @@ def scores_by_source(res) -> list[dict]:
     source: where imagination flatters or penalises a kind of chunk."""
     import numpy as np
 
-    from dreamsteer_jax.steer.candidates import SOURCE_PRIMITIVE
-    from dreamsteer_jax.steer.primitives import PRIMITIVE_NAMES
+    from dreamsteer_jax.steer.candidates import source_groups
 
-    groups = [("policy_samples", res["source"] < SOURCE_PRIMITIVE)]
-    groups += [(name, res["source"] == SOURCE_PRIMITIVE + i) for i, name in enumerate(PRIMITIVE_NAMES)]
     return [{"metric": "mean_score_by_source", "source": name, "score_real": float(res["score_real"][m].mean()),
              "score_imagined": float(res["score_imagined"][m].mean()), "gain": float(res["gain"][m].mean()),
-             "n": int(m.sum())} for name, m in groups]
+             "n": int(m.sum())} for name, m in source_groups(res["source"], "policy_samples").items()]
 
 
 def selection_rows(res) -> list[dict]:

@@ -23,9 +23,8 @@ from jaxtyping import Array, Bool, Float, Int, UInt8
 
 from dreamsteer_jax.eval.metrics import rate_row
 from dreamsteer_jax.models import text as text_lib
-from dreamsteer_jax.steer.candidates import SOURCE_PRIMITIVE
+from dreamsteer_jax.steer.candidates import source_groups
 from dreamsteer_jax.steer.pipeline import Method, SteerConfig, SteerParams, SteerSystem, make_steer, stack_methods
-from dreamsteer_jax.steer.primitives import PRIMITIVE_NAMES
 
 
 @chex.dataclass(frozen=True)
@@ -149,8 +148,7 @@ def summarize(env, result: EpisodeResult, metric: str = "success") -> dict[str, 
     names = env.task.object_names
     per_object = {names[o]: rate_row(int(hits[objs == o].sum()), int((objs == o).sum())) for o in np.unique(objs)}
     src = np.asarray(result.chosen_source).ravel()
-    hist = {"policy": int((src < SOURCE_PRIMITIVE).sum())}
-    hist.update({n: int((src == SOURCE_PRIMITIVE + i).sum()) for i, n in enumerate(PRIMITIVE_NAMES)})
+    hist = {name: int(mask.sum()) for name, mask in source_groups(src).items()}
     return {
         "metric": metric,
         "overall": rate_row(int(hits.sum()), hits.size),

@@ -48,10 +48,12 @@ def make_probe(env, system: SteerSystem, cfg: SteerConfig):
         z_true = jax.vmap(jax.vmap(encode))(images)
         z0 = encode(obs.images)
         z_hat = imagine_latents(system, params, obs, z0, cands.actions)
-        w = obs.view_mask.astype(jnp.float32)[None, None, :, None, None]
+        w = obs.view_mask.astype(jnp.float32)[:, None, None]  # [V, 1, 1]
         denom = jnp.sum(w) * z0.shape[-2] * z0.shape[-1]
-        mse = lambda a: jnp.sum(((a - z_true) ** 2) * w, axis=(2, 3, 4)) / denom  # noqa: E731
-        pair_mse = lambda a, b: jnp.sum(((a[:, None] - b[None]) ** 2) * w[0], axis=(2, 3, 4)) / denom  # noqa: E731
+        # latent MSE over the present views of frames [..., V, P, Dx] -> [...]
+        view_mse = lambda d: jnp.sum(d ** 2 * w, axis=(-3, -2, -1)) / denom  # noqa: E731
+        mse = lambda a: view_mse(a - z_true)  # noqa: E731
+        pair_mse = lambda a, b: view_mse(a[:, None] - b[None])  # noqa: E731  [C, C]
         last_hat, last_true = z_hat[:, -1], z_true[:, -1]  # [C, V, P, Dx]
         v = cfg.score_view
         real = images[:, :, v]

@@ -16,10 +16,18 @@ import jax.numpy as jnp
 from jaxtyping import Array, Bool, Float, Int
 
 from dreamsteer_jax.sim.kinematics import joint_chunk_to_deltas
-from dreamsteer_jax.steer.primitives import NUM_PRIMITIVES, primitive_chunks
+from dreamsteer_jax.steer.primitives import NUM_PRIMITIVES, PRIMITIVE_NAMES, primitive_chunks
 from dreamsteer_jax.types import Candidates
 
 SOURCE_PRIMITIVE = 100  # source ids >= this are primitives (id - SOURCE_PRIMITIVE = primitive index)
+
+
+def source_groups(source, policy_label: str = "policy") -> dict:
+    """Boolean masks over ``source`` ids (any shape, numpy or jax): ``policy_label`` for the policy
+    samples, then one per primitive by its ``steer.primitives`` name, in that order."""
+    groups = {policy_label: source < SOURCE_PRIMITIVE}
+    groups.update({name: source == SOURCE_PRIMITIVE + i for i, name in enumerate(PRIMITIVE_NAMES)})
+    return groups
 
 
 def gripper_command_of(gripper_width: Float[Array, "1"], open_width: float, closed_below: float = 0.9) -> Float[Array, ""]:
