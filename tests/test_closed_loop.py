@@ -61,5 +61,8 @@ def test_one_steered_episode_end_to_end(setup):
     assert res.target_object[0] == res.target_object[1]  # paired: the same initial scene
     summary = summarize(env, res)
     assert summary["overall"]["trials"] == 3
+    hist = summary["chosen_source"]  # every executed choice counted once: policy, then each primitive
+    assert list(hist)[0] == "policy" and len(hist) == 9 and sum(hist.values()) == res.chosen_source.size
+    assert hist["policy"] == int((res.chosen_source < 100).sum())
     with pytest.raises(ValueError, match="num_samples: expected in \\[1, 2\\], got 3"):
         run_episodes(env, system, params, steer_cfg, cfg.execute_steps, tok, full, 1, num_samples=3)
