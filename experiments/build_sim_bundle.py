@@ -42,6 +42,9 @@ class Args:
     # of generating ``policy_episodes`` new ones
     policy_data: str | None = None
     world_episodes: int = 256  # per data kind
+    # an existing world dataset (e.g. the `world_world_train` folder of an earlier build's --data) to
+    # train on instead of generating ``world_episodes`` new ones per kind
+    world_data: str | None = None
     gen_batch: int = 128
     tokenizer_steps: int | None = None  # None: the preset's schedule
     policy_steps: int | None = None
@@ -98,9 +101,10 @@ def main(args: Args) -> None:
     dirs = {}
     for i, (kind, task, n, role) in enumerate(specs):
         t0 = time.time()
-        if role == "policy" and args.policy_data is not None:
-            d, m = Path(args.policy_data), read_data_manifest(args.policy_data)
-            stage = f"reuse {args.policy_data}"
+        reuse = {"policy": args.policy_data, "world": args.world_data}[role]
+        if reuse is not None:
+            d, m = Path(reuse), read_data_manifest(reuse)
+            stage = f"reuse {reuse}"
         else:
             d = data / f"{role}_{task}"
             if d.exists():
