@@ -45,6 +45,10 @@ class Args:
     # an existing world dataset (e.g. the `world_world_train` folder of an earlier build's --data) to
     # train on instead of generating ``world_episodes`` new ones per kind
     world_data: str | None = None
+    # the world model also trains on the policy demonstrations; off: on the world data only, whose
+    # play and primitives episodes then are half of it (expert-like demos dominate otherwise, and a
+    # model fit to them imagines the demonstrated motion whatever the chunk)
+    world_model_policy_data: bool = True
     gen_batch: int = 128
     tokenizer_steps: int | None = None  # None: the preset's schedule
     policy_steps: int | None = None
@@ -118,6 +122,7 @@ def main(args: Args) -> None:
                      "wall_s": time.time() - t0})
         print(rows[-1], flush=True)
     world = dirs.get("world", []) + dirs["policy"]
+    wm_data = world if args.world_model_policy_data else dirs.get("world", [])
     out = args.out
     # components not trained here come from the base bundle, before training: value and world
     # model train on the (possibly copied) tokenizer's latents
@@ -129,7 +134,7 @@ def main(args: Args) -> None:
     steps = {"tokenizer": args.tokenizer_steps, "policy": args.policy_steps, "value": args.value_steps,
              "world-model": args.world_model_steps}
     order = tuple((c, ds) for c, ds in (("tokenizer", world), ("policy", dirs["policy"]), ("value", world),
-                                         ("world-model", world)) if c in args.components)
+                                         ("world-model", wm_data)) if c in args.components)
     trained_steps = {}
     for i, (component, ds) in enumerate(order):
         t0 = time.time()
