@@ -209,3 +209,22 @@ def test_warm_start_step_count_follows_the_chain_of_base_bundles():
     warm = {"steps": {"world_model": 310}, "warm_started": {"world_model": 600}, "base": chain}
     assert bsb._trained_steps(warm, "world_model") == 910
     assert bsb._trained_steps(chain, "value") == 0
+
+
+def test_value_degradation_scores_every_clip_kind_and_a_static_clip_near_zero(tmp_path):
+    from dreamsteer_jax.bundle import save_random_bundle
+    from dreamsteer_jax.data.generate import generate_dataset
+
+    data = tmp_path / "data"
+    generate_dataset("expert", "world_train", 2, str(data), preset="tiny", seed=0, batch=2, steps=8, progress=False)
+    save_random_bundle(tmp_path / "bundle", "tiny")
+    vd = load_script("experiments/value_degradation.py")
+    args = vd.Args(data=str(data), checkpoints=str(tmp_path / "bundle"), preset="tiny",
+                   frames=3, horizon=4, drift=(0.5,), noise=(0.1,), results=str(tmp_path))
+    vd.main(args)
+    rows = json.loads((tmp_path / "value_degradation.json").read_text())["rows"]
+    assert [r["method"] for r in rows] == ["true_future", "static", "drift_to_mean", "latent_noise"]
+    assert all(r["n"] == 3 and np.isfinite(r["mean_score"]) for r in rows)
+    assert abs(rows[1]["mean_score"]) < 1e-3
+    with pytest.raises(ValueError, match="--frames"):
+        vd.main(dataclasses.replace(args, frames=1000))
