@@ -46,8 +46,7 @@ class Args:
     # train on instead of generating ``world_episodes`` new ones per kind
     world_data: str | None = None
     # the world model also trains on the policy demonstrations; off: on the world data only, whose
-    # play and primitives episodes then are half of it (expert-like demos dominate otherwise, and a
-    # model fit to them imagines the demonstrated motion whatever the chunk)
+    # play and primitives episodes then are half of it instead of about an eighth
     world_model_policy_data: bool = True
     gen_batch: int = 128
     tokenizer_steps: int | None = None  # None: the preset's schedule
