@@ -99,10 +99,14 @@ def main(args: Args) -> None:
     world_kinds = ("expert", "noisy_expert", "play", "primitives")
     specs = [(("noisy_expert",), "policy_train", args.policy_episodes, "policy"),
              (world_kinds, "world_train", args.world_episodes * len(world_kinds), "world")]
-    if set(args.components) <= {"policy"}:
-        specs = specs[:1]  # the policy trains on its own data only
+    # the datasets each trained component reads; only those are generated (or reused)
+    reads = {"policy": {"policy"}, "tokenizer": {"world", "policy"}, "value": {"world", "policy"},
+             "world-model": {"world", "policy"} if args.world_model_policy_data else {"world"}}
+    needed = set().union(*(reads[c] for c in args.components))
     dirs = {}
-    for i, (kind, task, n, role) in enumerate(specs):
+    for i, (kind, task, n, role) in enumerate(specs):  # i seeds the generation: stable whatever is skipped
+        if role not in needed:
+            continue
         t0 = time.time()
         reuse = {"policy": args.policy_data, "world": args.world_data}[role]
         if reuse is not None:
@@ -120,7 +124,7 @@ def main(args: Args) -> None:
         rows.append({"stage": stage, "episodes": m["episodes"], "success_rate": succ,
                      "wall_s": time.time() - t0})
         print(rows[-1], flush=True)
-    world = dirs.get("world", []) + dirs["policy"]
+    world = dirs.get("world", []) + dirs.get("policy", [])
     wm_data = world if args.world_model_policy_data else dirs.get("world", [])
     out = args.out
     # components not trained here come from the base bundle, before training: value and world
@@ -132,7 +136,7 @@ def main(args: Args) -> None:
     _copy_components(args.base, out, cfg, copied, base_manifest.get("param_dtype", "float32"))
     steps = {"tokenizer": args.tokenizer_steps, "policy": args.policy_steps, "value": args.value_steps,
              "world-model": args.world_model_steps}
-    order = tuple((c, ds) for c, ds in (("tokenizer", world), ("policy", dirs["policy"]), ("value", world),
+    order = tuple((c, ds) for c, ds in (("tokenizer", world), ("policy", dirs.get("policy", [])), ("value", world),
                                          ("world-model", wm_data)) if c in args.components)
     trained_steps = {}
     for i, (component, ds) in enumerate(order):

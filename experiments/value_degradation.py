@@ -25,7 +25,7 @@ import tyro
 
 @dataclasses.dataclass(frozen=True)
 class Args:
-    data: str  # a dataset folder (`dreamsteer generate ...`, or a build's world_world_train)
+    data: str  # a dataset folder (`dreamsteer generate ...`, or a build's world_world_train); its first shard is read
     checkpoints: str | None = None  # bundle folder; default: the one shipped for the preset
     preset: str = "sim"
     frames: int = 32
@@ -57,7 +57,7 @@ def main(args: Args) -> None:
     from dreamsteer_jax.data.shards import load_shard, read_manifest
     from dreamsteer_jax.eval.report import run_meta, write_results
     from dreamsteer_jax.models import text as text_lib
-    from dreamsteer_jax.steer.pipeline import decode_frame_view
+    from dreamsteer_jax.steer.pipeline import decode_frame_view, score_frames
 
     t0 = time.time()
     cfg, system, params = load_bundle(args.checkpoints, args.preset)
@@ -71,15 +71,15 @@ def main(args: Args) -> None:
 
     encode = jax.jit(jax.vmap(jax.vmap(lambda x: system.vision.encode(params.vision, x))))  # [N, F, V, ...]
     decode = jax.jit(jax.vmap(jax.vmap(lambda z: decode_frame_view(system, params, z, view))))
-    score = jax.jit(jax.vmap(lambda clip, t: system.value.trajectory_score(params.value, clip, t)))
+    score = jax.jit(jax.vmap(lambda cur, frames, t: score_frames(system, params, cur, frames, t)))
     z = encode(jnp.asarray(clips))  # [N, H+1, V, P, Dx]
     z_now = z[:, :1]  # [N, 1, V, P, Dx]
     z_mean = z_now.mean(axis=(0, 2, 3), keepdims=True)
     k = (jnp.arange(1, h + 1, dtype=jnp.float32) / h)[None, :, None, None, None]
-    current = decode(z_now)  # [N, 1, h, w, 3]
+    current = decode(z_now)[:, 0]  # [N, h, w, 3]
 
     def scored(kind: str, param: float | None, z_future) -> dict:
-        s = np.asarray(score(jnp.concatenate([current, decode(z_future)], axis=1), tokens))
+        s = np.asarray(score(current, decode(z_future), tokens))
         return {"method": kind, "param": param, "mean_score": float(s.mean()), "std_score": float(s.std()),
                 "n": len(s)}
 
