@@ -15,7 +15,7 @@ import tyro
 
 Preset = Literal["tiny", "sim", "paper"]
 Model = Literal["tokenizer", "world-model", "policy", "value"]
-Kind = Literal["expert", "noisy_expert", "play", "primitives"]
+Kind = Literal["expert", "noisy_expert", "play", "primitives", "expert_branches"]
 Method = Literal["policy", "policy+steer", "full", "random", "primitives+steer", "oracle_world", "oracle_all"]
 
 

@@ -5,8 +5,8 @@ world model -> bundle, then a first steered-vs-unsteered check on held-out objec
 
 Data (all generated here with MJX; nothing is downloaded):
   policy data   noisy_expert demonstrations on `policy_train` (narrow: cubes only)
-  world data    expert + noisy_expert + play + primitives on `world_train` (broad procedural
-                objects, never the held-out ones) plus the policy data
+  world data    expert + noisy_expert + play + primitives + expert_branches on `world_train`
+                (broad procedural objects, never the held-out ones; --world-kinds) plus the policy data
 The policy trains on the policy data only; tokenizer, value and world model on the world data.
 
 Rebuilding part of a bundle: ``--components policy --base dreamsteer_jax/checkpoints/sim`` trains
@@ -42,11 +42,14 @@ class Args:
     # of generating ``policy_episodes`` new ones
     policy_data: str | None = None
     world_episodes: int = 256  # per data kind
+    # the world dataset's data kinds (sim.expert.POLICIES); the shipped bundle's world model was
+    # trained before expert_branches existed, on the first four
+    world_kinds: tuple[str, ...] = ("expert", "noisy_expert", "play", "primitives", "expert_branches")
     # an existing world dataset (e.g. the `world_world_train` folder of an earlier build's --data) to
     # train on instead of generating ``world_episodes`` new ones per kind
     world_data: str | None = None
-    # the world model also trains on the policy demonstrations; off: on the world data only, whose
-    # play and primitives episodes then are half of it instead of about an eighth
+    # the world model also trains on the policy demonstrations; off: on the world data only (the
+    # 512 policy demos otherwise outnumber each world kind's episodes)
     world_model_policy_data: bool = True
     gen_batch: int = 128
     tokenizer_steps: int | None = None  # None: the preset's schedule
@@ -94,11 +97,15 @@ def main(args: Args) -> None:
     if (set(args.components) != set(TRAIN_SHARE) or args.warm_start) and args.base is None:
         raise ValueError("--base: needed when --components does not train all four (the rest comes from it) "
                          "and for --warm-start")
+    from dreamsteer_jax.sim.expert import POLICIES
+
+    bad_kinds = [k for k in args.world_kinds if k not in POLICIES]
+    if bad_kinds or not args.world_kinds:
+        raise ValueError(f"--world-kinds: expected data kinds among {sorted(POLICIES)}, got {list(args.world_kinds)}")
     rows = []
     data = Path(args.data)
-    world_kinds = ("expert", "noisy_expert", "play", "primitives")
     specs = [(("noisy_expert",), "policy_train", args.policy_episodes, "policy"),
-             (world_kinds, "world_train", args.world_episodes * len(world_kinds), "world")]
+             (args.world_kinds, "world_train", args.world_episodes * len(args.world_kinds), "world")]
     # the datasets each trained component reads; only those are generated (or reused)
     reads = {"policy": {"policy"}, "tokenizer": {"world", "policy"}, "value": {"world", "policy"},
              "world-model": {"world", "policy"} if args.world_model_policy_data else {"world"}}

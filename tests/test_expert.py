@@ -106,3 +106,20 @@ def test_noise_and_episode_validation():
         X.policy_noise("dance")
     assert X.policy_noise("expert") == X.ExpertNoise()
     assert X.policy_noise("play", 2.0).action_std == 2 * X.NOISE_PRESETS["noisy"].action_std
+
+
+def test_expert_branches_mixes_expert_and_primitive_chunks(env, state):
+    """First chunk: the expert; later chunks: each all expert or one primitive, both seen."""
+    noise = X.ExpertNoise()
+    step = jax.jit(lambda s, t: (X.expert_branches_action(env, s.replace(step=t), jax.random.PRNGKey(0), noise),
+                                 X.expert_action(env, s.replace(step=t), jax.random.PRNGKey(0), noise),
+                                 X.primitives_action(env, s.replace(step=t), jax.random.PRNGKey(0), noise)))
+    kinds = []
+    for chunk in range(16):
+        b, e, p = (np.asarray(a) for a in step(state, chunk * X.PRIMITIVE_HORIZON))
+        assert np.allclose(b, e) or np.allclose(b, p)
+        kinds.append("expert" if np.allclose(b, e) else "primitive")
+        if chunk == 0:
+            assert np.allclose(b, e)
+    assert {"expert", "primitive"} <= set(kinds[1:])
+    assert X.policy_noise("expert_branches") == X.NOISE_PRESETS["noisy"]

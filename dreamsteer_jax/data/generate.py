@@ -2,8 +2,10 @@
 
 Data kinds (sim.expert.POLICIES): ``expert`` (deterministic scripted expert), ``noisy_expert``
 (successes and near-misses), ``play`` (smooth random motions with gripper toggles near the
-objects) and ``primitives`` (chunks of the 8 steering primitives). ``play`` and ``primitives`` give
-the broad, partly failing interaction data a world model needs.
+objects), ``primitives`` (chunks of the 8 steering primitives) and ``expert_branches`` (the noisy
+expert with random chunks replaced by primitives: primitives from the states steering scores them
+in). ``play``, ``primitives`` and ``expert_branches`` give the broad, partly failing interaction
+data a world model needs.
 
 Each control step t records the observation at t, the Cartesian delta action executed from t to
 t+1 (clipped to the env's bounds, as the env executes it), the joint targets the env reached for,

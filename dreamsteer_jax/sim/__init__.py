@@ -17,6 +17,7 @@ _LAZY = {
     "get_task": "tasks", "task_names": "tasks",
     "load_catalogue": "catalogue",
     "expert_action": "expert", "play_action": "expert", "primitives_action": "expert",
+    "expert_branches_action": "expert",
     "ExpertNoise": "expert", "evaluate_expert": "expert", "run_episodes": "expert",
     "fk": "kinematics", "ik": "kinematics", "jacobian": "kinematics", "joint_chunk_to_deltas": "kinematics",
 }

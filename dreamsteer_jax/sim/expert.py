@@ -1,4 +1,5 @@
-"""Scripted data policies on privileged state: the pick-and-place expert, "play", "primitives".
+"""Scripted data policies on privileged state: the pick-and-place expert, "play", "primitives",
+"expert_branches".
 
 Every policy has the signature ``policy(env, state, rng, noise) -> action f32[7]``: pure and
 jittable, single instance (vmap outside), ``env`` static (close over it). The expert keeps no
@@ -211,8 +212,28 @@ def primitives_action(env: Env, state: EnvState, rng: jax.Array,
     return _noisy(chunks[prim, state.step % PRIMITIVE_HORIZON], rng, noise)
 
 
+BRANCH_PRIMITIVE_PROB = 0.5  # chunks of an expert_branches episode (after the first) that are a primitive
+
+
+def expert_branches_action(env: Env, state: EnvState, rng: jax.Array,
+                           noise: ExpertNoise = ExpertNoise()) -> Float[Array, "7"]:
+    """The (noisy) expert with each ``PRIMITIVE_HORIZON``-step chunk after the first replaced, with
+    probability ``BRANCH_PRIMITIVE_PROB``, by a random steering primitive (as ``primitives_action``).
+
+    Steering scores primitives from the states a policy visits (above the object, at the grasp,
+    holding it), which ``primitives`` episodes from a reset seldom reach; here the expert brings the
+    arm there and the primitive's true outcome is recorded (moving up with open fingers lifts
+    nothing; closing at the grasp point grasps). The expert infers its phase from the state, so it
+    carries on from wherever a primitive left the arm."""
+    chunk = state.step // PRIMITIVE_HORIZON
+    branch = (chunk > 0) & jax.random.bernoulli(jax.random.fold_in(jax.random.fold_in(state.rng, 17), chunk),
+                                                BRANCH_PRIMITIVE_PROB)
+    return jnp.where(branch, primitives_action(env, state, rng, noise), expert_action(env, state, rng, noise))
+
+
 POLICIES: dict[str, Callable] = {"expert": expert_action, "noisy_expert": expert_action,
-                                 "play": play_action, "primitives": primitives_action}
+                                 "play": play_action, "primitives": primitives_action,
+                                 "expert_branches": expert_branches_action}
 
 
 def policy_noise(kind: str, scale: float = 1.0) -> ExpertNoise:
