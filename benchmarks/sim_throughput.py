@@ -2,6 +2,7 @@
 
     python benchmarks/sim_throughput.py --batches 1 16 64            # CPU
     python benchmarks/sim_throughput.py --batches 1024 4096          # GPU
+    python benchmarks/sim_throughput.py --variants physics+render    # one variant only
 
 One control step = IK + ``substeps`` MJX physics steps (0.1 s of simulated time at 10 Hz);
 "+render" adds the three 64x64 views of the `sim` preset each control step. Timed: ``steps``
@@ -19,6 +20,8 @@ import time
 
 import tyro
 
+VARIANTS = ("physics", "physics+render")
+
 
 @dataclasses.dataclass(frozen=True)
 class Args:
@@ -28,7 +31,13 @@ class Args:
     steps: int = 20
     repeats: int = 3
     seed: int = 0
+    variants: tuple[str, ...] = VARIANTS  # measured in this order (each batch compiles ~25 s on a GPU)
     results: str = "results"
+
+    def __post_init__(self):
+        bad = [v for v in self.variants if v not in VARIANTS]
+        if bad or not self.variants:
+            raise ValueError(f"--variants: expected a non-empty subset of {list(VARIANTS)}, got {list(self.variants)}")
 
 
 def main(args: Args) -> None:
@@ -54,7 +63,9 @@ def main(args: Args) -> None:
                       args.results, columns=["variant", "batch", "control_steps_per_s", "physics_steps_per_s",
                                              "median_ms", "p90_ms", "compile_s"])
 
-    for render in (False, True):
+    for variant in args.variants:
+        render = variant == "physics+render"
+
         def rollout(states, actions):
             def body(s, a):
                 s = jax.vmap(env.step)(s, a)
@@ -77,7 +88,7 @@ def main(args: Args) -> None:
                 times.append(time.time() - t0)
             med = float(np.median(times))
             sps = b * args.steps / med
-            rows.append({"variant": "physics+render" if render else "physics", "batch": b,
+            rows.append({"variant": variant, "batch": b,
                          "control_steps_per_s": sps, "physics_steps_per_s": sps * env.cfg.substeps,
                          "median_ms": 1000 * med / args.steps, "p90_ms": 1000 * float(np.percentile(times, 90)) / args.steps,
                          "calls": args.repeats, "compile_s": compile_s})
