@@ -49,7 +49,7 @@ class Args:
     # train on instead of generating ``world_episodes`` new ones per kind
     world_data: str | None = None
     # the world model also trains on the policy demonstrations; off: on the world data only (the
-    # 512 policy demos otherwise outnumber each world kind's episodes)
+    # policy demos otherwise outnumber each world kind's episodes)
     world_model_policy_data: bool = True
     gen_batch: int = 128
     tokenizer_steps: int | None = None  # None: the preset's schedule

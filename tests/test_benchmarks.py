@@ -211,6 +211,15 @@ def test_warm_start_step_count_follows_the_chain_of_base_bundles():
     assert bsb._trained_steps(chain, "value") == 0
 
 
+def test_build_rejects_unknown_world_kinds_before_generating(tmp_path):
+    bsb = load_script("experiments/build_sim_bundle.py")
+    args = bsb.Args(out=str(tmp_path / "b"), data=str(tmp_path / "d"), results=str(tmp_path), preset="tiny",
+                    world_kinds=("expert", "dance"))
+    with pytest.raises(ValueError, match=r"--world-kinds: expected data kinds among .*got \['expert', 'dance'\]"):
+        bsb.main(args)
+    assert not (tmp_path / "d").exists()
+
+
 def test_value_degradation_scores_every_clip_kind_and_a_static_clip_near_zero(tmp_path):
     from dreamsteer_jax.bundle import save_random_bundle
     from dreamsteer_jax.data.generate import generate_dataset
