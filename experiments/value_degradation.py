@@ -38,14 +38,15 @@ class Args:
 
 def sample_windows(arrays: dict, horizon: int, n: int, rng) -> tuple[list[int], list[int]]:
     """``n`` (episode, t) pairs whose frames t..t+horizon are all valid steps."""
-    valid = arrays["valid"]  # [E, T]
-    starts = [(e, t) for e in range(valid.shape[0]) for t in range(valid.shape[1] - horizon)
-              if valid[e, t:t + horizon + 1].all()]
-    if len(starts) < n:
-        raise ValueError(f"--frames: expected at most {len(starts)} (windows of {horizon + 1} valid steps "
+    import numpy as np
+
+    windows = np.lib.stride_tricks.sliding_window_view(np.asarray(arrays["valid"]), horizon + 1, axis=1)
+    eps, ts = np.nonzero(windows.all(axis=-1))  # row-major: episode, then start step
+    if len(eps) < n:
+        raise ValueError(f"--frames: expected at most {len(eps)} (windows of {horizon + 1} valid steps "
                          f"in the first shard), got {n}")
-    pick = rng.choice(len(starts), n, replace=False)
-    return [starts[i][0] for i in pick], [starts[i][1] for i in pick]
+    pick = rng.choice(len(eps), n, replace=False)
+    return eps[pick].tolist(), ts[pick].tolist()
 
 
 def main(args: Args) -> None:
@@ -57,7 +58,7 @@ def main(args: Args) -> None:
     from dreamsteer_jax.data.shards import load_shard, read_manifest
     from dreamsteer_jax.eval.report import run_meta, write_results
     from dreamsteer_jax.models import text as text_lib
-    from dreamsteer_jax.steer.pipeline import decode_frame_view, score_frames
+    from dreamsteer_jax.steer.pipeline import decode_view, score_frames
 
     t0 = time.time()
     cfg, system, params = load_bundle(args.checkpoints, args.preset)
@@ -70,7 +71,7 @@ def main(args: Args) -> None:
     tokens = jnp.asarray(np.stack([tok.encode(meta[e]["instruction"])[0] for e in eps]))
 
     encode = jax.jit(jax.vmap(jax.vmap(lambda x: system.vision.encode(params.vision, x))))  # [N, F, V, ...]
-    decode = jax.jit(jax.vmap(jax.vmap(lambda z: decode_frame_view(system, params, z, view))))
+    decode = jax.jit(lambda z: decode_view(system, params, z, view))  # [N, F, V, P, Dx] -> [N, F, h, w, 3]
     score = jax.jit(jax.vmap(lambda cur, frames, t: score_frames(system, params, cur, frames, t)))
     z = encode(jnp.asarray(clips))  # [N, H+1, V, P, Dx]
     z_now = z[:, :1]  # [N, 1, V, P, Dx]
