@@ -215,27 +215,3 @@ def test_warm_start_continues_the_weights_and_the_curriculum(trained, losses, vi
     expected = float(losses[warm[0]["objective"]](start, jbatch(get_batch(0)))[0])
     assert warm[0]["loss"] == pytest.approx(expected, rel=1e-4)
     assert fresh[0]["loss"] != pytest.approx(warm[0]["loss"], rel=1e-2)
-
-
-def test_action_contrast_compares_true_with_swapped_actions(module):
-    z, ctl, vm, valid = wt._inputs(module, jbatch(DATA[0]))
-    plain, m0 = L.teacher_forcing_loss(module.wm, z, ctl, vm, valid)
-    loss, m = L.teacher_forcing_loss(module.wm, z, ctl, vm, valid, 1.0, 0.1)
-    np.testing.assert_allclose(m["tf_mse"], m0["tf_mse"], rtol=1e-6)
-    np.testing.assert_allclose(loss, plain + m["contrast"], rtol=1e-5)
-    assert float(m["contrast"]) >= 0.0 and not np.isclose(float(m["swap_mse"]), float(m["tf_mse"]), rtol=1e-4)
-    same = {k: (jnp.broadcast_to(v[:1], v.shape) if k == "actions" else v) for k, v in ctl.items()}
-    loss_same, m_same = L.teacher_forcing_loss(module.wm, z, same, vm, valid, 1.0, 0.0)
-    np.testing.assert_allclose(m_same["swap_mse"], m_same["tf_mse"], rtol=1e-6)  # swapping changes nothing
-    assert float(m_same["contrast"]) == 0.0
-    with pytest.raises(ValueError, match="needs >= 2"):
-        L.teacher_forcing_loss(module.wm, z[:1], {k: v[:1] for k, v in ctl.items()}, vm[:1], valid[:1], 1.0)
-    with pytest.raises(ValueError, match="action_contrast_weight"):
-        L.WMLossConfig(action_contrast_weight=-1.0)
-
-
-def test_make_losses_wires_the_action_contrast(module):
-    fn = wt.make_losses(dataclasses.replace(LOSS_CFG, action_contrast_weight=0.5))[L.TEACHER_FORCING]
-    loss, metrics = fn(module, jbatch(DATA[1]), None)
-    assert {"contrast", "swap_mse", "contrast_won"} <= set(metrics)
-    np.testing.assert_allclose(loss, metrics["tf_mse"] + 0.5 * metrics["contrast"], rtol=1e-5)

@@ -7,13 +7,6 @@
   predictions of frames 1..h+1 against the truth. Gradients flow through that last pass only
   (the imagined context is a stop-gradient sample, as in scheduled sampling).
 
-* action contrast (optional, inside the teacher-forcing objective, weight
-  ``action_contrast_weight``): the same teacher-forced pass with every window's actions swapped
-  for another window's (the batch rolled by one); a hinge asks the true actions' one-step error
-  to beat the swapped actions' by ``action_contrast_margin`` times the window's copy-last error
-  (its frame-to-frame change). Without it a world model can lower the MSE while ignoring the
-  actions, and then imagines every candidate chunk alike (steering has nothing to choose by).
-
 Both are masked by view validity (absent views) and by episode validity (padded steps past an
 episode's end), and normalised by the number of supervised latent entries in the batch.
 
@@ -47,8 +40,6 @@ class WMLossConfig:
     tf_only_steps: int = 1000
     ramp_steps: int = 2000
     max_open_loop_fraction: float = 0.5
-    action_contrast_weight: float = 0.0
-    action_contrast_margin: float = 0.1
 
     def __post_init__(self):
         if self.h_rollout < 1:
@@ -57,11 +48,6 @@ class WMLossConfig:
             raise ValueError(f"WMLossConfig.max_open_loop_fraction: expected in [0, 1], got {self.max_open_loop_fraction}")
         if self.tf_only_steps < 0 or self.ramp_steps < 0:
             raise ValueError(f"WMLossConfig.tf_only_steps/ramp_steps: expected >= 0, got {self.tf_only_steps}/{self.ramp_steps}")
-        if self.action_contrast_weight < 0 or self.action_contrast_margin < 0:
-            raise ValueError(
-                "WMLossConfig.action_contrast_weight/action_contrast_margin: expected >= 0, got "
-                f"{self.action_contrast_weight}/{self.action_contrast_margin}"
-            )
 
     @property
     def window(self) -> int:
@@ -135,30 +121,11 @@ def _ratio(terms):
     return jnp.sum(s) / jnp.maximum(jnp.sum(c), 1.0)
 
 
-def teacher_forcing_loss(
-    model: WorldModel, z, controls: Controls, view_mask, valid, contrast_weight: float = 0.0, contrast_margin: float = 0.1
-):
-    """Batched (leading B on every argument) teacher-forcing loss and metrics; with
-    ``contrast_weight`` > 0 plus the action-contrast hinge (module doc), which needs B >= 2."""
-    tf = jax.vmap(lambda *a: teacher_forcing_terms(model, *a))
-    model_terms, copy_terms = tf(z, controls, view_mask, valid)
+def teacher_forcing_loss(model: WorldModel, z, controls: Controls, view_mask, valid):
+    """Batched (leading B on every argument) teacher-forcing loss and metrics."""
+    model_terms, copy_terms = jax.vmap(lambda *a: teacher_forcing_terms(model, *a))(z, controls, view_mask, valid)
     loss = _ratio(model_terms)
-    metrics = {"tf_mse": loss, "copy_mse": _ratio(copy_terms)}
-    if contrast_weight > 0:
-        if z.shape[0] < 2:
-            raise ValueError(f"action contrast: batch of {z.shape[0]} windows; swapping actions needs >= 2")
-        act = model.embodiment.action_field
-        swapped = dict(controls, **{act: jnp.roll(controls[act], 1, axis=0)})
-        swapped_terms, _ = tf(z, swapped, view_mask, valid)
-        per_window = lambda t: t[0] / jnp.maximum(t[1], 1.0)  # noqa: E731  [B] mean squared errors
-        e_true, e_swap, e_copy = per_window(model_terms), per_window(swapped_terms), per_window(copy_terms)
-        counted = (model_terms[1] > 0).astype(jnp.float32)
-        hinge = jax.nn.relu(e_true - e_swap + contrast_margin * e_copy)
-        contrast = jnp.sum(hinge * counted) / jnp.maximum(jnp.sum(counted), 1.0)
-        loss = loss + contrast_weight * contrast
-        metrics |= {"contrast": contrast, "swap_mse": _ratio(swapped_terms),
-                    "contrast_won": jnp.sum((e_true < e_swap) * counted) / jnp.maximum(jnp.sum(counted), 1.0)}
-    return loss, metrics
+    return loss, {"tf_mse": loss, "copy_mse": _ratio(copy_terms)}
 
 
 def open_loop_loss(model: WorldModel, z, controls: Controls, view_mask, valid, h_rollout: int):

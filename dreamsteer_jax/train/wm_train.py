@@ -76,9 +76,7 @@ def make_losses(loss_cfg: WMLossConfig) -> dict[str, LossFn]:
 
     def teacher_forcing(module, batch, rng):
         del rng
-        return L.teacher_forcing_loss(
-            module.wm, *_inputs(module, batch), loss_cfg.action_contrast_weight, loss_cfg.action_contrast_margin
-        )
+        return L.teacher_forcing_loss(module.wm, *_inputs(module, batch))
 
     def open_loop(module, batch, rng):
         del rng
