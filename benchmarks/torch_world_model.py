@@ -136,6 +136,7 @@ class TorchWorldModel(torch.nn.Module):
         self.vis_in, self.ctl_in, self.out_proj = lin("vis_in"), lin("ctl_in"), lin("out_proj")
         self.out_norm = {"scale": t(weights["out_norm.scale"]), "bias": t(weights["out_norm.bias"])}
         self.view_embed, self.ctl_embed = t(weights["view_embed"]), t(weights["ctl_embed"])
+        self.patch_embed = t(weights["patch_embed"]) if cfg.patch_embed else None
         r, c = np.meshgrid(np.arange(cfg.grid), np.arange(cfg.grid), indexing="ij")
         pos2d = np.tile(np.stack([r.ravel(), c.ravel()], -1), (cfg.num_views, 1)).astype(np.float32)
         self.cos2d, self.sin2d = _rope_angles(torch.as_tensor(pos2d, device=self.device), self.dh, cfg.rope_base)
@@ -204,6 +205,8 @@ class TorchWorldModel(torch.nn.Module):
         views present). Returns the next z."""
         n_c = z.shape[0]
         x = self._linear(z * vmask, self.vis_in) + self.view_embed[None, :, None, :]
+        if self.patch_embed is not None:
+            x = x + self.patch_embed[None]
         x = x.reshape(n_c, self.n, self.d)
         spatial_mask = None if key_mask is None else key_mask[None, None, None, :]
         band = (ring_pos <= t) & (ring_pos > t - self.cfg.context) & (ring_pos >= 0)

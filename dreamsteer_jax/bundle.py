@@ -24,7 +24,7 @@ from typing import Any
 
 import jax
 import jax.numpy as jnp
-from flax import nnx
+from flax import nnx, traverse_util
 
 from dreamsteer_jax.configs import Config, get_config
 from dreamsteer_jax.manifests import read_versioned_json, write_json_atomic
@@ -137,6 +137,32 @@ def load_component(path: str | os.PathLike, cfg: Config, component: str, stored_
     cls, ccfg = MODULES[component], _component_cfg(cfg, component)
     template = cast_module_params(nnx.eval_shape(lambda: cls(ccfg, rngs=nnx.Rngs(0))), jnp.dtype(stored_dtype))
     return cast_module_params(checkpoint.load_model(template, str(Path(path) / component)), jnp.float32)
+
+
+def warm_start_component(path: str | os.PathLike, preset: str, cfg: Config, component: str) -> nnx.Module:
+    """A bundle's trained ``component`` as a module of ``cfg``'s config, to train on (warm start).
+
+    The bundle's model is read with the config it was built with. Where ``cfg`` adds parameters
+    that model lacks (a switch such as ``world_model.patch_embed``), they keep ``cfg``'s initial
+    values; every parameter the bundle has must exist in ``cfg``'s model with the same shape
+    (ValueError naming it otherwise)."""
+    base_cfg = bundle_config(path, preset)
+    trained = load_component(path, base_cfg, component)
+    if _component_cfg(base_cfg, component) == _component_cfg(cfg, component):
+        return trained
+    fresh = MODULES[component](_component_cfg(cfg, component), rngs=nnx.Rngs(0))
+    state = nnx.state(fresh, nnx.Param)
+    new = traverse_util.flatten_dict(nnx.to_pure_dict(state), sep=".")
+    old = traverse_util.flatten_dict(nnx.to_pure_dict(nnx.state(trained, nnx.Param)), sep=".")
+    for name, value in old.items():
+        if name not in new:
+            raise ValueError(f"warm start from '{path}': {component} parameter {name} has no place in the new config")
+        if new[name].shape != value.shape:
+            raise ValueError(f"warm start from '{path}': {component} parameter {name}: "
+                             f"expected shape {new[name].shape}, the bundle has {value.shape}")
+    nnx.replace_by_pure_dict(state, traverse_util.unflatten_dict({**new, **old}, sep="."))
+    nnx.update(fresh, state)
+    return fresh
 
 
 def bundle_config(path: str | os.PathLike, preset: str, overrides: tuple[str, ...] | list[str] = ()) -> Config:

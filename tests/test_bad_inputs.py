@@ -681,3 +681,20 @@ def test_label_only_scenes_need_a_simulated_task_and_the_localisation_head(tmp_p
     assert entry._policy_scenes(get_config("tiny"), [str(imported)], seed=0, progress=False) is None
     with pytest.raises(ValueError, match=r"TrainSchedule.policy_scenes: expected >= 0, got -1"):
         get_config("tiny", ["train.policy_scenes=-1"])
+
+
+def test_warm_start_adds_new_parameters_and_refuses_reshaped_ones(tmp_path):
+    path = tmp_path / "base"
+    bundle_lib.save_random_bundle(path, "tiny", seed=0)
+    base_cfg = get_config("tiny")
+    base = bundle_lib.load_component(path, base_cfg, "world_model")
+    assert bundle_lib.warm_start_component(path, "tiny", base_cfg, "world_model").vis_in.kernel.shape == \
+        base.vis_in.kernel.shape
+    grown = bundle_lib.warm_start_component(path, "tiny", get_config("tiny", ["world_model.patch_embed=true"]),
+                                            "world_model")
+    np.testing.assert_array_equal(grown.vis_in.kernel[...], base.vis_in.kernel[...])
+    np.testing.assert_array_equal(grown.blocks.mlp.fc1.kernel[...], base.blocks.mlp.fc1.kernel[...])
+    assert not np.any(grown.patch_embed[...])
+    with pytest.raises(ValueError, match=r"world_model parameter .*: expected shape"):
+        bundle_lib.warm_start_component(path, "tiny", get_config("tiny", ["world_model.control_hidden=32"]),
+                                        "world_model")

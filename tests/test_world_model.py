@@ -3,6 +3,8 @@ input validation, and the sim/paper presets by abstract evaluation."""
 
 from __future__ import annotations
 
+import dataclasses
+
 import chex
 import jax
 import jax.numpy as jnp
@@ -230,3 +232,18 @@ def test_bf16_params_run_in_bf16_and_track_fp32(params):
     assert out.dtype == jnp.bfloat16
     err = float(jnp.max(jnp.abs(out.astype(jnp.float32) - ref)))
     assert err < 0.05 * float(jnp.max(jnp.abs(ref))), err
+
+
+def test_patch_embed_starts_at_zero_and_keeps_cache_equal_to_recompute(params, fns):
+    cfg = dataclasses.replace(CFG, patch_embed=True)
+    model = wm.WorldModel(cfg, rngs=nnx.Rngs(0))
+    model.out_proj.kernel[...] = params.merge().out_proj.kernel[...]
+    assert model.patch_embed.shape == (V, P, CFG.d_model) and not jnp.any(model.patch_embed[...])
+    with_embed = ModelParams.of(model)
+    z, ctl = latents(3, seed=4), controls(3 - 1 + 5, 3, seed=4)
+    np.testing.assert_allclose(fns["rollout"](with_embed, z, ctl, ALL), fns["rollout"](params, z, ctl, ALL), atol=1e-6)
+    model.patch_embed[...] = 0.5 * jax.random.normal(jax.random.key(3), model.patch_embed.shape)
+    moved = ModelParams.of(model)
+    cached = fns["rollout"](moved, z, ctl, ALL)
+    np.testing.assert_allclose(cached, fns["recompute"](moved, z, ctl, ALL), rtol=1e-4, atol=1e-4)
+    assert not np.allclose(cached, fns["rollout"](params, z, ctl, ALL), atol=1e-3)

@@ -5,8 +5,9 @@ executed from t to t+1, state s[t] observed at t). The model predicts z_hat[t+1]
 f(z[<=t], c[<=t]) as a residual on z[t]; ``forward`` returns it for every t (teacher forcing).
 
 Architecture. Visual latents and control tokens (``ControlTokenizer``: one MLP per action/state
-component) are linearly projected to width D; learned view and control-token embeddings; RoPE
-(2-D over patch (row, col) in spatial attention, 1-D over absolute time in temporal attention).
+component) are linearly projected to width D; learned view and control-token embeddings
+(optionally per-patch ones too, ``patch_embed``); RoPE (2-D over patch (row, col) in spatial
+attention, 1-D over absolute time in temporal attention).
 N pre-norm layers, each: (i) spatial self-attention over all visual tokens of a frame (absent
 views excluded from keys) then banded causal temporal self-attention per patch; (ii) banded
 causal temporal self-attention jointly over all control tokens, and an MLP on them; (iii)
@@ -77,6 +78,12 @@ class WorldModelConfig:
     embodiment: str = "franka"
     rope_base: float = 10_000.0
     attention_impl: str | None = None  # None: XLA; "cudnn": fused kernel where it applies (attention.use_cudnn)
+    # A learned absolute embedding per (view, patch) added to the visual tokens. RoPE gives the
+    # spatial attention relative offsets only, and the cross-attention to the control tokens
+    # none: without it a patch knows where it is in the image only from its content (a linear
+    # probe of the sim tokenizer's latents finds the patch row/col to about one patch). Zero-
+    # initialised, so switching it on for a warm start begins from the same predictions.
+    patch_embed: bool = False
 
     def __post_init__(self):
         for f in ("num_views", "grid", "latent_dim", "d_model", "layers", "heads", "context", "control_dim"):
@@ -243,6 +250,8 @@ class WorldModel(nnx.Module):
         init = nnx.initializers.normal(0.02)
         self.view_embed = nnx.Param(init(rngs.params(), (cfg.num_views, d)))
         self.ctl_embed = nnx.Param(init(rngs.params(), (self.tokenizer.num_tokens, d)))
+        if cfg.patch_embed:
+            self.patch_embed = nnx.Param(jnp.zeros((cfg.num_views, cfg.num_patches, d)))
 
         @nnx.split_rngs(splits=cfg.layers)
         @nnx.vmap(in_axes=(0,), out_axes=0)
@@ -289,6 +298,8 @@ class WorldModel(nnx.Module):
         cfg, dt = self.cfg, self.compute_dtype
         vmask = view_mask.astype(dt)[None, :, None, None]
         x = self.vis_in(z.astype(dt) * vmask) + self.view_embed[...].astype(dt)[None, :, None, :]
+        if cfg.patch_embed:
+            x = x + self.patch_embed[...].astype(dt)[None]
         return x.reshape(z.shape[0], cfg.num_tokens, cfg.d_model)
 
     def _embed_controls(self, controls):

@@ -96,9 +96,9 @@ def train_component(component: str, preset: str, data: Sequence[str], out: str, 
     run_dir = os.path.join(out, "runs", COMPONENT_DIRS[component])
     init = None
     if init_from is not None:
-        from dreamsteer_jax.bundle import load_component
+        from dreamsteer_jax.bundle import warm_start_component
 
-        init = load_component(init_from, cfg, COMPONENT_DIRS[component])
+        init = warm_start_component(init_from, preset, cfg, COMPONENT_DIRS[component])
     with prefetchers:
         if component == "tokenizer":
             from dreamsteer_jax.train.tokenizer_train import train_tokenizer
