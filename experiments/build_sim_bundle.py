@@ -137,9 +137,10 @@ def main(args: Args) -> None:
     # components not trained here come from the base bundle, before training: value and world
     # model train on the (possibly copied) tokenizer's latents
     copied = [COMPONENT_DIRS[c] for c in TRAIN_SHARE if c not in args.components]
-    lent = copied + ([COMPONENT_DIRS[c] for c in args.components] if args.warm_start else [])
     cfg = get_config(args.preset, args.override)
-    base_manifest = read_manifest(args.base, cfg, lent) if args.base is not None else {}
+    # copied components must match this run's config; warm-started ones are read with the base's
+    # own config and may gain parameters (bundle.warm_start_component checks them)
+    base_manifest = read_manifest(args.base, cfg, copied) if args.base is not None else {}
     _copy_components(args.base, out, cfg, copied, base_manifest.get("param_dtype", "float32"))
     steps = {"tokenizer": args.tokenizer_steps, "policy": args.policy_steps, "value": args.value_steps,
              "world-model": args.world_model_steps}
