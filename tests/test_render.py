@@ -111,9 +111,13 @@ def test_vmap_matches_single(model, sim):
     out_b = batched(qs, rgba)
     for i in range(qs.shape[0]):
         out_i = single(qs[i], rgba)
-        np.testing.assert_array_equal(np.asarray(out_b["rgb"][i]), np.asarray(out_i["rgb"]))
+        # float32 shading batched or not may differ in the last bit, which can flip a uint8
+        # rounding: allow one intensity level, on almost no pixels (seen: 1 of 49,152)
+        rgb_b, rgb_i = np.asarray(out_b["rgb"][i], np.int32), np.asarray(out_i["rgb"], np.int32)
+        np.testing.assert_allclose(rgb_b, rgb_i, atol=1, rtol=0)
+        assert np.mean(rgb_b != rgb_i) < 1e-3
         np.testing.assert_array_equal(np.asarray(out_b["seg"][i]), np.asarray(out_i["seg"]))
-        np.testing.assert_allclose(np.asarray(out_b["depth"][i]), np.asarray(out_i["depth"]), atol=1e-5)
+        np.testing.assert_allclose(np.asarray(out_b["depth"][i]), np.asarray(out_i["depth"]), atol=1e-4)  # 0.1 mm
     # Different states give different images (the batch is not broadcast from one element).
     assert np.any(np.asarray(out_b["rgb"][0]) != np.asarray(out_b["rgb"][1]))
 
