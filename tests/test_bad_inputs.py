@@ -688,8 +688,8 @@ def test_warm_start_adds_new_parameters_and_refuses_reshaped_ones(tmp_path):
     bundle_lib.save_random_bundle(path, "tiny", seed=0)
     base_cfg = get_config("tiny")
     base = bundle_lib.load_component(path, base_cfg, "world_model")
-    assert bundle_lib.warm_start_component(path, "tiny", base_cfg, "world_model").vis_in.kernel.shape == \
-        base.vis_in.kernel.shape
+    same = bundle_lib.warm_start_component(path, "tiny", base_cfg, "world_model")
+    np.testing.assert_array_equal(same.vis_in.kernel[...], base.vis_in.kernel[...])
     grown = bundle_lib.warm_start_component(path, "tiny", get_config("tiny", ["world_model.patch_embed=true"]),
                                             "world_model")
     np.testing.assert_array_equal(grown.vis_in.kernel[...], base.vis_in.kernel[...])

@@ -237,3 +237,34 @@ def test_value_degradation_scores_every_clip_kind_and_a_static_clip_near_zero(tm
     assert abs(rows[1]["mean_score"]) < 1e-3
     with pytest.raises(ValueError, match="--frames"):
         vd.main(dataclasses.replace(args, frames=1000))
+
+
+def test_wm_action_use_reports_swap_and_moving_patch_figures(tmp_path):
+    from dreamsteer_jax.bundle import save_random_bundle
+    from dreamsteer_jax.data.generate import generate_dataset
+
+    data = tmp_path / "data"
+    generate_dataset("expert", "world_train", 2, str(data), preset="tiny", seed=0, batch=2, steps=8, progress=False)
+    save_random_bundle(tmp_path / "bundle", "tiny")
+    wau = load_script("experiments/wm_action_use.py")
+    wau.main(wau.Args(data=str(data), checkpoints=str(tmp_path / "bundle"), preset="tiny", batches=1,
+                      batch_size=3, horizon=4, results=str(tmp_path)))
+    rows = json.loads((tmp_path / "wm_action_use.json").read_text())["rows"]
+    by = {(r["metric"], r.get("actions")): r for r in rows}
+    assert set(by) == {("tf_mse", "own"), ("tf_mse", "swapped"), ("tf_mse", "copy_last"), ("ol_mse", "own"),
+                       ("ol_mse", "swapped"), ("copy_error_share_top", None), ("model_over_copy_top", None),
+                       ("model_over_copy_rest", None)}
+    # a random bundle's residual head is zero: it predicts "no change" whatever the actions
+    np.testing.assert_allclose(by["tf_mse", "own"]["value"], by["tf_mse", "copy_last"]["value"], rtol=1e-5)
+    np.testing.assert_allclose(by["tf_mse", "swapped"]["value"], by["tf_mse", "own"]["value"], rtol=1e-5)
+    np.testing.assert_allclose(by["model_over_copy_top", None]["value"], 1.0, rtol=1e-4)
+    assert 0.1 <= by["copy_error_share_top", None]["value"] <= 1.0
+
+
+def test_moving_patch_figures_split_the_error_by_change():
+    wau = load_script("experiments/wm_action_use.py")
+    copy = np.array([[1.0] * 9 + [11.0]])  # one patch changes most and carries 11 / 20 of the change
+    model = np.array([[0.5] * 9 + [2.2]])
+    out = wau.moving_patch_figures(model, copy)
+    np.testing.assert_allclose([out["copy_error_share_top"], out["model_over_copy_top"], out["model_over_copy_rest"]],
+                               [11 / 20, 0.2, 0.5])
