@@ -53,7 +53,8 @@ class Args:
     torch_compile: bool = True
     torch_mode: str | None = None  # torch.compile mode (None = default; e.g. "max-autotune-no-cudagraphs")
     dump_hlo: bool = False  # write the cached variant's optimised HLO next to the results
-    profile: str | None = None  # folder for a jax.profiler trace of 3 cached calls per view count
+    profile: str | None = None  # folder for a jax.profiler trace of 3 cached calls per view count (summarised
+    # into the results by benchmarks/trace_summary.py: kernels, idle fraction, time by kernel category)
     check_tol: float = 0.05  # agreement check: max |diff| <= tol * max |cached|
     out_scale: float = 0.1  # random output head: the untrained zero head would predict "no change"
     seed: int = 0
@@ -170,9 +171,8 @@ def run_views(args: Args, views: int, save=lambda rows, info: None) -> tuple[lis
             ref = outs[variant]
         times = time_calls(fns[variant], args.calls, args.warmup, sync)
         if variant == "cached" and args.profile:
-            with jax.profiler.trace(str(Path(args.profile) / f"cached_{views}view")):
-                for _ in range(3):
-                    sync(fns[variant]())
+            info["profile_cached"] = profile_calls(fns[variant], sync, Path(args.profile) / f"cached_{views}view",
+                                                   flops["cached"])
         rows.append(_row(variant, views, times, flops.get(variant, flops["cached"]), floor_ms, args, first))
         rows[-1]["max_abs_diff_vs_first"] = float(np.max(np.abs(outs[variant] - ref)))
         print(f"{variant:>10}: median {rows[-1]['median_ms']:.2f} ms, p90 {rows[-1]['p90_ms']:.2f} ms, "
@@ -181,6 +181,21 @@ def run_views(args: Args, views: int, save=lambda rows, info: None) -> tuple[lis
         info["max_abs_output"] = float(np.max(np.abs(ref)))
         save(rows, info)
     return rows, info
+
+
+def profile_calls(fn, sync, folder: Path, flops: float, calls: int = 3) -> dict:
+    """Traces ``calls`` calls of ``fn`` into ``folder`` and summarises where the device time went
+    (``trace_summary``: kernels per call, idle fraction, time by kernel category, what bounds it)."""
+    import jax
+    import trace_summary
+
+    with jax.profiler.trace(str(folder)):
+        for _ in range(calls):
+            sync(fn())
+    summary = trace_summary.summarize_trace(folder, calls, flops)
+    cats = ", ".join(f"{k} {v['ms_per_call']:.1f} ms" for k, v in summary.get("by_category", {}).items())
+    print(f"   profile: {summary['limit']}" + (f"; per call {cats}" if cats else ""), flush=True)
+    return summary
 
 
 def hlo_stats(text: str) -> dict:

@@ -268,3 +268,48 @@ def test_moving_patch_figures_split_the_error_by_change():
     out = wau.moving_patch_figures(model, copy)
     np.testing.assert_allclose([out["copy_error_share_top"], out["model_over_copy_top"], out["model_over_copy_rest"]],
                                [11 / 20, 0.2, 0.5])
+
+
+def test_trace_summary_reads_device_streams(tmp_path):
+    """A synthetic GPU trace: two calls, each a gemm, an attention kernel, a fusion and a copy on the
+    compute stream, a copy overlapping on a second stream, a 100 us host gap between the calls, and a
+    derived "XLA Ops" line that repeats the kernels (it must not be counted)."""
+    import gzip
+
+    ts = load_script("benchmarks/trace_summary.py")
+    meta = [{"ph": "M", "name": "process_name", "pid": 1, "args": {"name": "/device:GPU:0"}},
+            {"ph": "M", "name": "process_name", "pid": 2, "args": {"name": "/host:CPU"}},
+            {"ph": "M", "name": "thread_name", "pid": 1, "tid": 7, "args": {"name": "Stream #7(Compute)"}},
+            {"ph": "M", "name": "thread_name", "pid": 1, "tid": 8, "args": {"name": "Stream #8(MemcpyD2D)"}},
+            {"ph": "M", "name": "thread_name", "pid": 1, "tid": 9, "args": {"name": "XLA Ops"}}]
+    kernels = [("sm90_xmma_gemm_bf16bf16_bf16f32", 50.0), ("cudnn_generated_fort_native_sdpa_sm90", 30.0),
+               ("loop_add_fusion", 10.0), ("dynamic_update_slice_fusion", 10.0)]
+    events, t = [], 0.0
+    for _ in range(2):
+        for name, dur in kernels:
+            events.append({"ph": "X", "pid": 1, "tid": 7, "ts": t, "dur": dur, "name": name})
+            events.append({"ph": "X", "pid": 1, "tid": 9, "ts": t, "dur": dur, "name": name})
+            t += dur
+        events.append({"ph": "X", "pid": 1, "tid": 8, "ts": t - 15.0, "dur": 10.0, "name": "Memcpy DtoD"})
+        events.append({"ph": "X", "pid": 2, "tid": 3, "ts": t, "dur": 100.0, "name": "PjitFunction(f)"})
+        t += 100.0
+    folder = tmp_path / "plugins" / "profile" / "run"
+    folder.mkdir(parents=True)
+    with gzip.open(folder / "host.trace.json.gz", "wt") as f:
+        json.dump({"traceEvents": meta + events}, f)
+
+    s = ts.summarize_trace(tmp_path, calls=2, flops=1e9)
+    assert s["device_events"] == 10 and s["kernels_per_call"] == 5
+    assert s["kernel_ms_per_call"] == pytest.approx(0.110)  # 100 us + the 10 us overlapping copy
+    assert s["busy_ms_per_call"] == pytest.approx(0.100)  # the overlap counted once
+    assert s["span_ms_per_call"] == pytest.approx(0.150)  # 100 + 100 + 100 (gap) us over 2 calls
+    assert s["idle_fraction"] == pytest.approx(1 / 3)
+    cats = s["by_category"]
+    assert cats["gemm"]["ms_per_call"] == pytest.approx(0.050) and cats["attention"]["ms_per_call"] == pytest.approx(0.030)
+    assert cats["copy"]["kernels_per_call"] == 2 and cats["other"]["ms_per_call"] == pytest.approx(0.010)
+    assert s["matmul_tflops"] == pytest.approx(1e9 / 80e-6 / 1e12)
+    assert s["limit"].startswith("launch/host bound") and s["top_kernels"][0]["name"].startswith("sm90_xmma_gemm")
+    with pytest.raises(FileNotFoundError, match="no \\*.trace.json.gz"):
+        ts.summarize_trace(tmp_path / "plugins" / "none", calls=2)
+    with pytest.raises(ValueError, match="calls: expected >= 1, got 0"):
+        ts.summarize_events([], 0)
