@@ -45,7 +45,7 @@ def main(args: Args) -> None:
     from dreamsteer_jax.bundle import load_bundle
     from dreamsteer_jax.eval.closed_loop import instruction_table
     from dreamsteer_jax.eval.metrics import pearson, spearman
-    from dreamsteer_jax.eval.probe import make_probe, probe_states
+    from dreamsteer_jax.eval.probe import probe_batches
     from dreamsteer_jax.eval.report import run_meta, write_results
     from dreamsteer_jax.models import text as text_lib
     from dreamsteer_jax.sim.env import make_env
@@ -56,20 +56,13 @@ def main(args: Args) -> None:
     cfg, system, params = load_bundle(args.checkpoints, args.preset)
     env = make_env(args.task, cfg.env)
     table = jnp.asarray(instruction_table(env, text_lib.Tokenizer.from_config(cfg.policy.text)))
-    probe = jax.jit(jax.vmap(make_probe(env, system, cfg.steer), in_axes=(None, 0, 0, 0)))
-    keys = jax.random.split(jax.random.key(args.seed), 2 * args.states)
-    observe = jax.jit(jax.vmap(env.observe))
-    advance = np.tile(np.array([0, 15, 30, 45]), args.states // 4 + 1)[: args.states]
     outs, psnrs = [], []
-    for start in range(0, args.states, args.batch):
-        sl = slice(start, start + args.batch)
-        states = probe_states(env, keys[:args.states][sl], advance[sl])
-        tokens = table[states.target_object, states.receptacle]
-        out = jax.device_get(probe(params, states, tokens, keys[args.states:][sl]))
-        outs.append(out)
+    observe = jax.jit(jax.vmap(env.observe))
+    for states, _, out in probe_batches(env, system, cfg.steer, params, table, args.states, args.batch, args.seed):
+        outs.append(jax.device_get(out))
         obs = jax.device_get(observe(states))
         psnrs.append(evaluate_psnr(params.vision, np.asarray(obs.images), np.asarray(obs.view_mask)))
-        print(f"probed {start + args.batch}/{args.states} states, {time.time() - t0:.0f} s", flush=True)
+        print(f"probed {sum(len(o['gain']) for o in outs)}/{args.states} states, {time.time() - t0:.0f} s", flush=True)
     res = {k: np.concatenate([o[k] for o in outs]) for k in outs[0]}
     n_states, c, h = res["mse_world_model"].shape
     meta = lambda name: run_meta(name, args.preset, args.seed, time.time() - t0, config=dataclasses.asdict(args))  # noqa: E731

@@ -313,3 +313,47 @@ def test_trace_summary_reads_device_streams(tmp_path):
         ts.summarize_trace(tmp_path / "plugins" / "none", calls=2)
     with pytest.raises(ValueError, match="calls: expected >= 1, got 0"):
         ts.summarize_events([], 0)
+
+
+def test_score_horizon_selection_rows_truncate_and_anchor():
+    from dreamsteer_jax.steer.candidates import SOURCE_PRIMITIVE
+
+    sh = load_script("experiments/score_horizon.py")
+    source = np.array([[0, 1, SOURCE_PRIMITIVE]])
+    gain = np.array([[0.1, 0.2, 0.5]])
+    # per-step pair scores [S=1, C=3, H=2]: the primitive leads at step 1, policy sample 1 overall
+    per_step = np.array([[[0.0, 0.0], [0.1, 0.9], [0.5, -0.5]]])
+    rows = sh.selection_rows(gain, source, {("imagined", "consecutive"): per_step, ("imagined", "anchored"): per_step},
+                             (1, 2))
+    by = {(r["rule"], r["k"], r["candidates"]): r for r in rows}
+    assert len(rows) == 8
+    assert by["consecutive", 1, "all"]["selection_gain"] == pytest.approx(0.5)
+    assert by["consecutive", 1, "all"]["primitive_rate"] == 1.0
+    assert by["consecutive", 2, "all"]["selection_gain"] == pytest.approx(0.2)  # sums 0, 1.0, 0
+    assert by["anchored", 2, "all"]["selection_gain"] == pytest.approx(0.2)  # step 2 alone: 0, 0.9, -0.5
+    assert by["consecutive", 1, "policy_samples"]["selection_gain"] == pytest.approx(0.2)
+    assert by["consecutive", 1, "policy_samples"]["primitive_rate"] == 0.0
+
+
+def test_score_horizon_runs_on_the_tiny_preset(tmp_path):
+    from dreamsteer_jax.bundle import save_random_bundle
+    from dreamsteer_jax.configs import get_config
+
+    save_random_bundle(tmp_path / "bundle", "tiny")
+    h = get_config("tiny").steer.horizon
+    sh = load_script("experiments/score_horizon.py")
+    with pytest.raises(ValueError, match=f"horizons: expected values in 1..{h}"):
+        sh.main(sh.Args(checkpoints=str(tmp_path / "bundle"), preset="tiny", horizons=(h + 1,), results=str(tmp_path)))
+    sh.main(sh.Args(checkpoints=str(tmp_path / "bundle"), preset="tiny", states=2, batch=2, horizons=(1, h),
+                    results=str(tmp_path)))
+    data = json.loads((tmp_path / "score_horizon.json").read_text())
+    rows = data["rows"]
+    assert len(rows) == 2 * 2 * 2 * 2 and {r["frames"] for r in rows} == {"imagined", "real"}
+    by = {(r["frames"], r["rule"], r["k"], r["candidates"]): r for r in rows}
+    for frames in ("imagined", "real"):  # one pair: both rules score the first frame alike
+        for cands in ("all", "policy_samples"):
+            assert by[frames, "anchored", 1, cands]["selection_gain"] == by[frames, "consecutive", 1, cands][
+                "selection_gain"]
+            assert by[frames, "consecutive", 1, "policy_samples"]["primitive_rate"] == 0.0
+    s = data["summary"]
+    assert s["random"] <= s["best"] and s["best_policy_sample"] <= s["best"] and s["states"] == 2

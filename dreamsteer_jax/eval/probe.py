@@ -81,6 +81,27 @@ def probe_states(env, rngs: jax.Array, advance_steps: np.ndarray):
     return _advance_fn(env, int(np.max(advance_steps)))(rngs, jnp.asarray(advance_steps))
 
 
+ADVANCE_CYCLE = (0, 15, 30, 45)  # noisy-expert steps before probing: reach, grasp, transport, place
+
+
+def probe_batches(env, system: SteerSystem, cfg: SteerConfig, params: SteerParams, table, n_states: int,
+                  batch: int, seed: int):
+    """Yields ``(states, tokens, outputs)`` per batch of ``batch`` probe states (the last may be
+    shorter): ``n_states`` held-out episodes advanced by ``ADVANCE_CYCLE`` in turn, probed with
+    candidates sampled from ``seed``. Every experiment that probes uses these states, so their
+    figures are comparable. ``table`` [objects, receptacles, L] holds the instruction tokens."""
+    if n_states < 1 or batch < 1:
+        raise ValueError(f"n_states, batch: expected >= 1, got {n_states}, {batch}")
+    probe = jax.jit(jax.vmap(make_probe(env, system, cfg), in_axes=(None, 0, 0, 0)))
+    keys = jax.random.split(jax.random.key(seed), 2 * n_states)
+    advance = np.resize(np.asarray(ADVANCE_CYCLE), n_states)
+    for start in range(0, n_states, batch):
+        sl = slice(start, min(start + batch, n_states))
+        states = probe_states(env, keys[:n_states][sl], advance[sl])
+        tokens = table[states.target_object, states.receptacle]
+        yield states, tokens, probe(params, states, tokens, keys[n_states:][sl])
+
+
 @functools.lru_cache(maxsize=4)
 def _advance_fn(env, max_steps: int):
     """The jitted batch of ``probe_states``, compiled once per (env, max_steps)."""
