@@ -52,6 +52,37 @@ def pair_scores(progress, current, frames):
     return jax.vmap(one)(frames)
 
 
+def clip_scores(env, system, params, steer_cfg):
+    """A jitted ``(states, tokens, out) -> {(frames, rule): [S, C, H]}`` per-step pair scores of a
+    probe batch (``out`` from ``eval.probe``: ``imagined`` and ``real`` [S, C, H, h, w, 3]), for
+    frames in (imagined, real) and rule in (consecutive, anchored). The imagined clips start from
+    the current frame as the pipeline scores it (through the tokenizer when
+    ``steer_cfg.reconstruct_current``), the real ones from the observed frame, as the probe's
+    ``score_imagined`` and ``score_real`` do: summed over H, consecutive gives those scores."""
+    import jax
+
+    from dreamsteer_jax.steer.pipeline import decode_frame_view
+
+    view = steer_cfg.score_view
+
+    def one(state, tokens, imagined, real):
+        obs = env.observe(state)
+        current_real = obs.images[view]
+        current_imagined = (decode_frame_view(system, params, system.vision.encode(params.vision, obs.images), view)
+                            if steer_cfg.reconstruct_current else current_real)
+        progress = lambda a, b: system.value.progress(params.value, a, b, tokens)  # noqa: E731
+        return pair_scores(progress, current_imagined, imagined), pair_scores(progress, current_real, real)
+
+    batched = jax.jit(jax.vmap(one))
+
+    def score_batch(states, tokens, out) -> dict:
+        (ci, ai), (cr, ar) = batched(states, tokens, out["imagined"], out["real"])
+        return {("imagined", "consecutive"): ci, ("imagined", "anchored"): ai,
+                ("real", "consecutive"): cr, ("real", "anchored"): ar}
+
+    return score_batch
+
+
 def selection_rows(gain, source, scores: dict, horizons) -> list[dict]:
     """Rows of selection gain per (frames, rule, k, candidates). ``gain`` [S, C], ``source`` [S, C],
     ``scores[(frames, rule)]`` [S, C, H] per-step pair scores."""
@@ -75,7 +106,6 @@ def selection_rows(gain, source, scores: dict, horizons) -> list[dict]:
 
 
 def main(args: Args) -> None:
-    import jax
     import jax.numpy as jnp
     import numpy as np
 
@@ -86,7 +116,6 @@ def main(args: Args) -> None:
     from dreamsteer_jax.models import text as text_lib
     from dreamsteer_jax.sim.env import make_env
     from dreamsteer_jax.steer.candidates import SOURCE_PRIMITIVE
-    from dreamsteer_jax.steer.pipeline import decode_frame_view
 
     t0 = time.time()
     cfg, system, params = load_bundle(args.checkpoints, args.preset)
@@ -95,23 +124,10 @@ def main(args: Args) -> None:
         raise ValueError(f"horizons: expected values in 1..{h} (the steering horizon), got {args.horizons}")
     env = make_env(args.task, cfg.env)
     table = jnp.asarray(instruction_table(env, text_lib.Tokenizer.from_config(cfg.policy.text)))
-    view = cfg.steer.score_view
-
-    def currents(state):  # the current frame as the pipeline scores it (through the tokenizer) and as observed
-        obs = env.observe(state)
-        decoded = decode_frame_view(system, params, system.vision.encode(params.vision, obs.images), view)
-        return (decoded if cfg.steer.reconstruct_current else obs.images[view]), obs.images[view]
-
-    def scores(cur_imagined, cur_real, imagined, real, tokens):
-        progress = lambda a, b: system.value.progress(params.value, a, b, tokens)  # noqa: E731
-        return pair_scores(progress, cur_imagined, imagined), pair_scores(progress, cur_real, real)
-
-    currents_fn, scores_fn = jax.jit(jax.vmap(currents)), jax.jit(jax.vmap(scores))
+    score_batch = clip_scores(env, system, params, cfg.steer)
     acc: dict = {}
     for states, tokens, out in probe_batches(env, system, cfg.steer, params, table, args.states, args.batch, args.seed):
-        (ci, ai), (cr, ar) = scores_fn(*currents_fn(states), out["imagined"], out["real"], tokens)
-        batch_out = {"gain": out["gain"], "source": out["source"], ("imagined", "consecutive"): ci,
-                     ("imagined", "anchored"): ai, ("real", "consecutive"): cr, ("real", "anchored"): ar}
+        batch_out = {"gain": out["gain"], "source": out["source"], **score_batch(states, tokens, out)}
         for k, x in batch_out.items():
             acc.setdefault(k, []).append(np.asarray(x))
         print(f"scored {sum(len(g) for g in acc['gain'])}/{args.states} states, {time.time() - t0:.0f} s", flush=True)

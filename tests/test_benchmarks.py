@@ -335,6 +335,7 @@ def test_score_horizon_selection_rows_truncate_and_anchor():
     assert by["consecutive", 1, "policy_samples"]["primitive_rate"] == 0.0
 
 
+@pytest.mark.slow  # ~230 s of CPU compilation (the probe program again); test_probe covers clip_scores
 def test_score_horizon_runs_on_the_tiny_preset(tmp_path):
     from dreamsteer_jax.bundle import save_random_bundle
     from dreamsteer_jax.configs import get_config

@@ -80,3 +80,24 @@ def test_real_scores_and_gain_follow_their_definitions(probed):
         np.testing.assert_allclose(out["score_real"][1, cand], real, rtol=1e-3, atol=1e-3)
         rec = score_frames(system, params, current_recon, recon[cand], tokens)
         np.testing.assert_allclose(out["score_reconstructed"][1, cand], rec, rtol=1e-3, atol=1e-3)
+
+
+def test_score_horizon_clip_scores_sum_to_the_probe_scores(probed):
+    """experiments/score_horizon.py on the probe's outputs: summed over H, the consecutive
+    per-step scores are the probe's trajectory scores (imagined and real); the anchored score of
+    the first frame is the consecutive one; the selection rows cover every (frames, rule, k, pool)."""
+    from test_benchmarks import load_script
+
+    sh = load_script("experiments/score_horizon.py")
+    out, h = probed["out"], probed["cfg"].policy.horizon
+    scores = sh.clip_scores(probed["env"], probed["system"], probed["params"], probed["steer_cfg"])(
+        probed["states"], probed["tokens"], out)
+    scores = {k: np.asarray(v) for k, v in scores.items()}
+    for frames, probe_key in (("imagined", "score_imagined"), ("real", "score_real")):
+        assert scores[frames, "consecutive"].shape == scores[frames, "anchored"].shape == (STATES, SAMPLES + 8, h)
+        np.testing.assert_allclose(scores[frames, "consecutive"].sum(-1), out[probe_key], rtol=1e-3, atol=1e-3)
+        np.testing.assert_allclose(scores[frames, "anchored"][..., 0], scores[frames, "consecutive"][..., 0],
+                                   rtol=1e-5, atol=1e-6)
+    rows = sh.selection_rows(out["gain"], out["source"], scores, (1, h))
+    assert len(rows) == 4 * 2 * 2
+    assert all(r["primitive_rate"] == 0.0 for r in rows if r["candidates"] == "policy_samples")
