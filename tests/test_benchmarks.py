@@ -220,15 +220,25 @@ def test_build_rejects_unknown_world_kinds_before_generating(tmp_path):
     assert not (tmp_path / "d").exists()
 
 
-def test_value_degradation_scores_every_clip_kind_and_a_static_clip_near_zero(tmp_path):
+@pytest.fixture(scope="module")
+def tiny_expert_data(tmp_path_factory):
+    """Two tiny expert world_train episodes of 8 steps and a random tiny bundle, shared by the
+    diagnostics below (one generation compile instead of one per test): ``(data, bundle)`` dirs."""
     from dreamsteer_jax.bundle import save_random_bundle
     from dreamsteer_jax.data.generate import generate_dataset
 
-    data = tmp_path / "data"
-    generate_dataset("expert", "world_train", 2, str(data), preset="tiny", seed=0, batch=2, steps=8, progress=False)
-    save_random_bundle(tmp_path / "bundle", "tiny")
+    root = tmp_path_factory.mktemp("tiny_expert")
+    generate_dataset("expert", "world_train", 2, str(root / "data"), preset="tiny", seed=0, batch=2, steps=8,
+                     progress=False)
+    save_random_bundle(root / "bundle", "tiny")
+    return root / "data", root / "bundle"
+
+
+@pytest.mark.xdist_group("tiny_expert_data")  # one worker builds the fixture once
+def test_value_degradation_scores_every_clip_kind_and_a_static_clip_near_zero(tmp_path, tiny_expert_data):
+    data, bundle = tiny_expert_data
     vd = load_script("experiments/value_degradation.py")
-    args = vd.Args(data=str(data), checkpoints=str(tmp_path / "bundle"), preset="tiny",
+    args = vd.Args(data=str(data), checkpoints=str(bundle), preset="tiny",
                    frames=3, horizon=4, drift=(0.5,), noise=(0.1,), results=str(tmp_path))
     vd.main(args)
     rows = json.loads((tmp_path / "value_degradation.json").read_text())["rows"]
@@ -239,15 +249,11 @@ def test_value_degradation_scores_every_clip_kind_and_a_static_clip_near_zero(tm
         vd.main(dataclasses.replace(args, frames=1000))
 
 
-def test_wm_action_use_reports_swap_and_moving_patch_figures(tmp_path):
-    from dreamsteer_jax.bundle import save_random_bundle
-    from dreamsteer_jax.data.generate import generate_dataset
-
-    data = tmp_path / "data"
-    generate_dataset("expert", "world_train", 2, str(data), preset="tiny", seed=0, batch=2, steps=8, progress=False)
-    save_random_bundle(tmp_path / "bundle", "tiny")
+@pytest.mark.xdist_group("tiny_expert_data")
+def test_wm_action_use_reports_swap_and_moving_patch_figures(tmp_path, tiny_expert_data):
+    data, bundle = tiny_expert_data
     wau = load_script("experiments/wm_action_use.py")
-    wau.main(wau.Args(data=str(data), checkpoints=str(tmp_path / "bundle"), preset="tiny", batches=1,
+    wau.main(wau.Args(data=str(data), checkpoints=str(bundle), preset="tiny", batches=1,
                       batch_size=3, horizon=4, results=str(tmp_path)))
     rows = json.loads((tmp_path / "wm_action_use.json").read_text())["rows"]
     by = {(r["metric"], r.get("actions")): r for r in rows}

@@ -10,11 +10,12 @@
 # results.tar (the results/ files), log.txt, and for "build" the bundle as sim_bundle.tar.part-*
 # (15 MB pieces: `cat sim_bundle.tar.part-* | tar -x -C runs`).
 # Knobs: T_<STAGE> limits (s), TRIALS / ORACLE_TRIALS / POLICY_TRIALS / PROBE_STATES, TABLE_BATCH
-# (closed-loop environments per compiled batch of the tables, default 256), SIM_BATCHES.
+# (closed-loop environments per compiled batch of the tables, default 256), and gpu_bench.sh's
+# (T_SIM, SIM_BATCHES, ...) for the bench stage.
 set -o pipefail
 . experiments/gpu/setup.sh || exit 1
 R=/tmp/results; mkdir -p $R
-STAGES=${STAGES:-"build probe fit policy ood instruction proposal latency bench sim"}
+STAGES=${STAGES:-"build probe fit policy ood instruction proposal latency bench"}
 BUNDLE=${BUNDLE:-/tmp/sim_bundle}
 pack() { tar -C /tmp -cf "$OUT/results.tar" results; }
 stage() { local limit=$1; shift; echo "== $(date +%T) $*" | tee -a "$OUT/log.txt"
@@ -37,7 +38,5 @@ has instruction && stage ${T_INSTR:-200} $TABLES --tables instruction_following 
   --oracle-trials ${ORACLE_TRIALS:-50}
 has proposal && stage ${T_PROP:-200} $TABLES --tables proposal_count --k-trials ${TRIALS:-100}
 has latency && stage ${T_LAT:-120} python3 experiments/latency.py --checkpoints $BUNDLE --results $R
-has bench && stage ${T_BENCH:-400} bash benchmarks/gpu_bench.sh $R
-has sim && stage ${T_SIM:-60} python3 benchmarks/sim_throughput.py --batches ${SIM_BATCHES:-1024 4096} --steps 10 \
-  --repeats 2 --results $R
+has bench && stage ${T_BENCH:-580} bash benchmarks/gpu_bench.sh $R  # sim_throughput first, then the speed benchmarks
 ls -la "$OUT"
