@@ -160,21 +160,19 @@ def selection_rows(res) -> list[dict]:
     choose among the policy samples only (the ``policy+steer`` row: steering without primitives)."""
     import numpy as np
 
-    from dreamsteer_jax.steer.candidates import SOURCE_PRIMITIVE
+    from dreamsteer_jax.eval.probe import policy_sample_argmax, selection
 
-    gain = res["gain"]  # [S, C]
-    rows_idx = np.arange(gain.shape[0])
+    gain, source = res["gain"], res["source"]  # [S, C]
     picks = {"best": gain.argmax(1), "policy": np.zeros(gain.shape[0], int),
              "argmax_real": res["score_real"].argmax(1), "argmax_reconstructed": res["score_reconstructed"].argmax(1),
              "argmax_imagined": res["score_imagined"].argmax(1)}
-    sampled = res["source"] < SOURCE_PRIMITIVE  # [S, C]: the policy's candidates
     for name, score in (("best", gain), ("argmax_real", res["score_real"]), ("argmax_imagined", res["score_imagined"])):
-        picks[f"{name}_policy_samples"] = np.where(sampled, score, -np.inf).argmax(1)
+        picks[f"{name}_policy_samples"] = policy_sample_argmax(score, source)
     out = [{"metric": "selection_gain", "selector": "random", "value": float(gain.mean()), "n": int(gain.shape[0])}]
     for name, idx in picks.items():
-        out.append({"metric": "selection_gain", "selector": name, "value": float(gain[rows_idx, idx].mean()),
-                    "primitive_rate": float((res["source"][rows_idx, idx] >= SOURCE_PRIMITIVE).mean()),
-                    "n": int(gain.shape[0])})
+        sel = selection(gain, source, idx)
+        out.append({"metric": "selection_gain", "selector": name, "value": sel["selection_gain"],
+                    "primitive_rate": sel["primitive_rate"], "n": int(gain.shape[0])})
     return out
 
 

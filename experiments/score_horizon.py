@@ -52,31 +52,22 @@ def pair_scores(progress, current, frames):
     return jax.vmap(one)(frames)
 
 
-def clip_scores(env, system, params, steer_cfg):
-    """A jitted ``(states, tokens, out) -> {(frames, rule): [S, C, H]}`` per-step pair scores of a
-    probe batch (``out`` from ``eval.probe``: ``imagined`` and ``real`` [S, C, H, h, w, 3]), for
-    frames in (imagined, real) and rule in (consecutive, anchored). The imagined clips start from
-    the current frame as the pipeline scores it (through the tokenizer when
-    ``steer_cfg.reconstruct_current``), the real ones from the observed frame, as the probe's
-    ``score_imagined`` and ``score_real`` do: summed over H, consecutive gives those scores."""
+def clip_scores(system, params):
+    """A jitted ``(tokens, out) -> {(frames, rule): [S, C, H]}``: per-step pair scores of a probe
+    batch (``out`` from ``eval.probe``), for frames in (imagined, real) and rule in (consecutive,
+    anchored). Imagined clips start from the probe's ``current_decoded`` frame, real ones from its
+    ``current`` frame, as its ``score_imagined`` and ``score_real`` do: summed over H, consecutive
+    gives those scores."""
     import jax
 
-    from dreamsteer_jax.steer.pipeline import decode_frame_view
-
-    view = steer_cfg.score_view
-
-    def one(state, tokens, imagined, real):
-        obs = env.observe(state)
-        current_real = obs.images[view]
-        current_imagined = (decode_frame_view(system, params, system.vision.encode(params.vision, obs.images), view)
-                            if steer_cfg.reconstruct_current else current_real)
+    def one(tokens, current_decoded, current, imagined, real):
         progress = lambda a, b: system.value.progress(params.value, a, b, tokens)  # noqa: E731
-        return pair_scores(progress, current_imagined, imagined), pair_scores(progress, current_real, real)
+        return pair_scores(progress, current_decoded, imagined), pair_scores(progress, current, real)
 
     batched = jax.jit(jax.vmap(one))
 
-    def score_batch(states, tokens, out) -> dict:
-        (ci, ai), (cr, ar) = batched(states, tokens, out["imagined"], out["real"])
+    def score_batch(tokens, out) -> dict:
+        (ci, ai), (cr, ar) = batched(tokens, out["current_decoded"], out["current"], out["imagined"], out["real"])
         return {("imagined", "consecutive"): ci, ("imagined", "anchored"): ai,
                 ("real", "consecutive"): cr, ("real", "anchored"): ar}
 
@@ -86,22 +77,15 @@ def clip_scores(env, system, params, steer_cfg):
 def selection_rows(gain, source, scores: dict, horizons) -> list[dict]:
     """Rows of selection gain per (frames, rule, k, candidates). ``gain`` [S, C], ``source`` [S, C],
     ``scores[(frames, rule)]`` [S, C, H] per-step pair scores."""
-    import numpy as np
+    from dreamsteer_jax.eval.probe import policy_sample_argmax, selection
 
-    from dreamsteer_jax.steer.candidates import SOURCE_PRIMITIVE
-
-    idx = np.arange(gain.shape[0])
-    sampled = source < SOURCE_PRIMITIVE
     rows = []
     for (frames, rule), per_step in scores.items():
         for k in horizons:
             s = per_step[:, :, :k].sum(-1) if rule == "consecutive" else per_step[:, :, k - 1]
-            for cands, masked in (("all", s), ("policy_samples", np.where(sampled, s, -np.inf))):
-                pick = masked.argmax(1)
+            for cands, pick in (("all", s.argmax(1)), ("policy_samples", policy_sample_argmax(s, source))):
                 rows.append({"frames": frames, "rule": rule, "k": int(k), "candidates": cands,
-                             "selection_gain": float(gain[idx, pick].mean()),
-                             "primitive_rate": float((source[idx, pick] >= SOURCE_PRIMITIVE).mean()),
-                             "n": int(gain.shape[0])})
+                             **selection(gain, source, pick), "n": int(gain.shape[0])})
     return rows
 
 
@@ -111,11 +95,10 @@ def main(args: Args) -> None:
 
     from dreamsteer_jax.bundle import load_bundle
     from dreamsteer_jax.eval.closed_loop import instruction_table
-    from dreamsteer_jax.eval.probe import probe_batches
+    from dreamsteer_jax.eval.probe import policy_sample_argmax, probe_batches, selection
     from dreamsteer_jax.eval.report import markdown_table, run_meta, write_results
     from dreamsteer_jax.models import text as text_lib
     from dreamsteer_jax.sim.env import make_env
-    from dreamsteer_jax.steer.candidates import SOURCE_PRIMITIVE
 
     t0 = time.time()
     cfg, system, params = load_bundle(args.checkpoints, args.preset)
@@ -124,19 +107,19 @@ def main(args: Args) -> None:
         raise ValueError(f"horizons: expected values in 1..{h} (the steering horizon), got {args.horizons}")
     env = make_env(args.task, cfg.env)
     table = jnp.asarray(instruction_table(env, text_lib.Tokenizer.from_config(cfg.policy.text)))
-    score_batch = clip_scores(env, system, params, cfg.steer)
+    score_batch = clip_scores(system, params)
     acc: dict = {}
-    for states, tokens, out in probe_batches(env, system, cfg.steer, params, table, args.states, args.batch, args.seed):
-        batch_out = {"gain": out["gain"], "source": out["source"], **score_batch(states, tokens, out)}
+    for _, tokens, out in probe_batches(env, system, cfg.steer, params, table, args.states, args.batch, args.seed):
+        batch_out = {"gain": out["gain"], "source": out["source"], **score_batch(tokens, out)}
         for k, x in batch_out.items():
             acc.setdefault(k, []).append(np.asarray(x))
         print(f"scored {sum(len(g) for g in acc['gain'])}/{args.states} states, {time.time() - t0:.0f} s", flush=True)
     res = {k: np.concatenate(v) for k, v in acc.items()}
     gain, source = res.pop("gain"), res.pop("source")
     rows = selection_rows(gain, source, res, args.horizons)
-    sampled = source < SOURCE_PRIMITIVE
     summary = {"policy_first_sample": float(gain[:, 0].mean()), "best": float(gain.max(1).mean()),
-               "random": float(gain.mean()), "best_policy_sample": float(np.where(sampled, gain, -np.inf).max(1).mean()),
+               "random": float(gain.mean()),
+               "best_policy_sample": selection(gain, source, policy_sample_argmax(gain, source))["selection_gain"],
                "states": int(gain.shape[0]), "candidates": int(gain.shape[1]), "horizon": h}
     cols = ["frames", "rule", "k", "candidates", "selection_gain", "primitive_rate", "n"]
     write_results("score_horizon", rows, summary,

@@ -68,6 +68,7 @@ def test_real_scores_and_gain_follow_their_definitions(probed):
     v = probed["steer_cfg"].score_view
     state, tokens = _state(probed["states"], 1), probed["tokens"][1]
     obs = env.observe(state)
+    np.testing.assert_allclose(np.asarray(obs.images[v], int), np.asarray(out["current"][1], int), atol=1)
     images, progress = true_rollouts(env, state, jnp.asarray(out["actions"][1]))
     # jitted-and-vmapped vs eager rendering may round a pixel differently
     np.testing.assert_allclose(np.asarray(images[:, :, v], int), np.asarray(out["real"][1], int), atol=1)
@@ -90,8 +91,7 @@ def test_score_horizon_clip_scores_sum_to_the_probe_scores(probed):
 
     sh = load_script("experiments/score_horizon.py")
     out, h = probed["out"], probed["cfg"].policy.horizon
-    scores = sh.clip_scores(probed["env"], probed["system"], probed["params"], probed["steer_cfg"])(
-        probed["states"], probed["tokens"], out)
+    scores = sh.clip_scores(probed["system"], probed["params"])(probed["tokens"], out)
     scores = {k: np.asarray(v) for k, v in scores.items()}
     for frames, probe_key in (("imagined", "score_imagined"), ("real", "score_real")):
         assert scores[frames, "consecutive"].shape == scores[frames, "anchored"].shape == (STATES, SAMPLES + 8, h)

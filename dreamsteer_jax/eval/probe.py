@@ -18,7 +18,13 @@ true simulator and in the world model, and returns per candidate and step:
   final_mse_true_pairs [C, C], final_mse_imagined_pairs [C, C]  the same among true last frames
                           and among imagined ones (how far the chunks' outcomes spread apart)
   real / imagined [C, H, h, w, 3] frames of the scored view (for videos)
+  current / current_decoded [h, w, 3] the observed frame of the scored view, and the frame the
+                          imagined clips are scored from (through the tokenizer when
+                          ``cfg.reconstruct_current``, as steer.pipeline scores it)
   source, actions [C], [C, H, 7] where each candidate came from and its actions
+
+``selection(gain, source, pick)`` and ``policy_sample_argmax(score, source)`` (host side, numpy) turn
+per-state picks into the offline selection figures the probing experiments report.
 
 ``probe_states`` drives a batch of held-out episodes with the noisy expert for a few steps so the
 probed states cover reach, grasp and transport, not only the initial scene.
@@ -32,7 +38,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from dreamsteer_jax.steer.candidates import build_candidates, gripper_command_of
+from dreamsteer_jax.steer.candidates import SOURCE_PRIMITIVE, build_candidates, gripper_command_of
 from dreamsteer_jax.steer.pipeline import (SteerConfig, SteerParams, SteerSystem, decode_frame_view, decode_view,
                                           imagine_latents, score_frames, true_rollouts)
 
@@ -70,7 +76,7 @@ def make_probe(env, system: SteerSystem, cfg: SteerConfig):
             gain=progress[:, -1] - env.privileged(state).progress, real=real, imagined=imagined,
             final_mse_cross=pair_mse(last_hat, last_true), final_mse_true_pairs=pair_mse(last_true, last_true),
             final_mse_imagined_pairs=pair_mse(last_hat, last_hat),
-            source=cands.source, actions=cands.actions,
+            source=cands.source, actions=cands.actions, current=obs.images[v], current_decoded=current_decoded,
         )
 
     return probe
@@ -79,6 +85,21 @@ def make_probe(env, system: SteerSystem, cfg: SteerConfig):
 def probe_states(env, rngs: jax.Array, advance_steps: np.ndarray):
     """Initial states advanced by ``advance_steps[i]`` noisy-expert control steps (vmapped)."""
     return _advance_fn(env, int(np.max(advance_steps)))(rngs, jnp.asarray(advance_steps))
+
+
+def selection(gain: np.ndarray, source: np.ndarray, pick: np.ndarray) -> dict:
+    """Offline one-step steering: ``pick`` [S] candidate indices into ``gain`` / ``source`` [S, C].
+    Returns the mean true gain of the picked candidates (``selection_gain``) and the share of
+    them that are primitives (``primitive_rate``)."""
+    rows = np.arange(gain.shape[0])
+    return {"selection_gain": float(gain[rows, pick].mean()),
+            "primitive_rate": float((source[rows, pick] >= SOURCE_PRIMITIVE).mean())}
+
+
+def policy_sample_argmax(score: np.ndarray, source: np.ndarray) -> np.ndarray:
+    """Per state [S], the index of the highest-``score`` [S, C] candidate among the policy
+    samples only (the ``policy+steer`` choice: steering without primitives)."""
+    return np.where(source < SOURCE_PRIMITIVE, score, -np.inf).argmax(1)
 
 
 ADVANCE_CYCLE = (0, 15, 30, 45)  # noisy-expert steps before probing: reach, grasp, transport, place
