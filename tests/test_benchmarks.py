@@ -222,13 +222,14 @@ def test_build_rejects_unknown_world_kinds_before_generating(tmp_path):
 
 @pytest.fixture(scope="module")
 def tiny_expert_data(tmp_path_factory):
-    """Two tiny expert world_train episodes of 8 steps and a random tiny bundle, shared by the
-    diagnostics below (one generation compile instead of one per test): ``(data, bundle)`` dirs."""
+    """Two tiny noisy-expert policy_train episodes of 8 steps and a random tiny bundle, shared by the
+    diagnostics below (one generation compile instead of one per test, and the same recorder as
+    test_cli's and test_data's, so the persistent cache serves it): ``(data, bundle)`` dirs."""
     from dreamsteer_jax.bundle import save_random_bundle
     from dreamsteer_jax.data.generate import generate_dataset
 
     root = tmp_path_factory.mktemp("tiny_expert")
-    generate_dataset("expert", "world_train", 2, str(root / "data"), preset="tiny", seed=0, batch=2, steps=8,
+    generate_dataset("noisy_expert", "policy_train", 2, str(root / "data"), preset="tiny", seed=0, batch=2, steps=8,
                      progress=False)
     save_random_bundle(root / "bundle", "tiny")
     return root / "data", root / "bundle"

@@ -34,7 +34,7 @@ def test_oracle_rollout_equals_stepping_the_simulator(setup):
     state = jax.jit(env.reset)(jax.random.key(0))
     chunks = 0.02 * jax.random.normal(jax.random.key(1), (2, 3, 7))
     frames, progress = jax.jit(lambda s, a: true_rollouts(env, s, a))(state, chunks)
-    step, observe = jax.jit(env.step), jax.jit(env.observe)
+    step, observe, privileged = jax.jit(env.step), jax.jit(env.observe), jax.jit(env.privileged)
     for c in range(2):
         s = state
         for t in range(3):
@@ -42,7 +42,7 @@ def test_oracle_rollout_equals_stepping_the_simulator(setup):
             # one fused program vs separate calls: float rounding may flip a pixel's last bit
             diff = np.abs(frames[c, t].astype(int) - np.asarray(observe(s).images, int))
             assert diff.max() <= 2 and (diff > 0).mean() < 1e-3, (diff.max(), (diff > 0).mean())
-            np.testing.assert_allclose(progress[c, t], env.privileged(s).progress, atol=1e-5)
+            np.testing.assert_allclose(progress[c, t], privileged(s).progress, atol=1e-5)
 
 
 def test_one_steered_episode_end_to_end(setup):

@@ -146,15 +146,17 @@ def test_generated_sim_data_records_the_target_grasp_point(tmp_path):
     from dreamsteer_jax.data.shards import STEP_FIELDS
     from dreamsteer_jax.sim.env import make_env
 
+    # the arguments of test_cli's and test_benchmarks' generation: one compiled recorder (persistent cache)
     m = generate_dataset("noisy_expert", "policy_train", 2, str(tmp_path / "g"), preset="tiny", seed=3, batch=2,
-                         progress=False, steps=6)
-    assert m["fields"]["valid"]["shape"] == [6] and m["config"]["steps"] == 6  # episodes cut to the steps asked
+                         progress=False, steps=8)
+    assert m["fields"]["valid"]["shape"] == [8] and m["config"]["steps"] == 8  # episodes cut to the steps asked
     assert m["fields"]["target_pos"] == {"shape": [m["fields"]["valid"]["shape"][0], 3], "dtype": "float32"}
     loader = WindowLoader(tmp_path / "g", window=1, batch_size=1, fields=(*STEP_FIELDS, "target_pos"))
     first = loader.episode(0)["target_pos"][0]
     env = make_env("policy_train", "tiny")
-    reset = env.reset(jax.random.split(jax.random.key(3), 2)[0])  # the episode's key, as generate splits it
-    np.testing.assert_allclose(first, np.asarray(env.privileged(reset).grasp_point), atol=1e-5)
+    # jitted: eager MJX dispatches op by op (tens of seconds on CPU); test_env compiles the same reset
+    reset = jax.jit(env.reset)(jax.random.split(jax.random.key(3), 2)[0])  # the episode's key, as generate splits it
+    np.testing.assert_allclose(first, np.asarray(jax.jit(env.privileged)(reset).grasp_point), atol=1e-5)
 
 
 def test_label_only_scenes_are_reset_renders_with_their_grasp_points():
@@ -169,9 +171,10 @@ def test_label_only_scenes_are_reset_renders_with_their_grasp_points():
     assert scenes["images"].shape == (3, len(VIEWS), size, size, 3) and scenes["view_mask"].shape == (3, len(VIEWS))
     assert scenes["images"].dtype == np.uint8 and scenes["target_pos"].shape == (3, 3)
     key = jax.random.split(jax.random.fold_in(jax.random.key(3), 1), 3)[2]
-    reset = env.reset(key)
-    np.testing.assert_allclose(scenes["target_pos"][2], np.asarray(env.privileged(reset).grasp_point), atol=1e-5)
-    np.testing.assert_array_equal(scenes["images"][2], np.asarray(env.observe(reset).images))
+    reset = jax.jit(env.reset)(key)
+    np.testing.assert_allclose(scenes["target_pos"][2], np.asarray(jax.jit(env.privileged)(reset).grasp_point),
+                               atol=1e-5)
+    np.testing.assert_array_equal(scenes["images"][2], np.asarray(jax.jit(env.observe)(reset).images))
     assert scenes["instruction"][2] == env.instruction(reset)
     with pytest.raises(ValueError, match="count and batch must be >= 1"):
         render_scenes(env, 0)

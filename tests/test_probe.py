@@ -67,20 +67,26 @@ def test_real_scores_and_gain_follow_their_definitions(probed):
     system, params, env, out = probed["system"], probed["params"], probed["env"], probed["out"]
     v = probed["steer_cfg"].score_view
     state, tokens = _state(probed["states"], 1), probed["tokens"][1]
-    obs = env.observe(state)
-    np.testing.assert_allclose(np.asarray(obs.images[v], int), np.asarray(out["current"][1], int), atol=1)
-    images, progress = true_rollouts(env, state, jnp.asarray(out["actions"][1]))
-    # jitted-and-vmapped vs eager rendering may round a pixel differently
-    np.testing.assert_allclose(np.asarray(images[:, :, v], int), np.asarray(out["real"][1], int), atol=1)
-    np.testing.assert_allclose(out["gain"][1], progress[:, -1] - env.privileged(state).progress, atol=1e-6)
-    encode = lambda im: system.vision.encode(params.vision, im)  # noqa: E731
-    recon = decode_view(system, params, jax.vmap(jax.vmap(encode))(images), v)
-    current_recon = decode_view(system, params, encode(obs.images)[None, None], v)[0, 0]
-    for cand in (0, SAMPLES):  # a policy sample and a primitive
-        real = score_frames(system, params, obs.images[v], jnp.asarray(out["real"][1, cand]), tokens)
-        np.testing.assert_allclose(out["score_real"][1, cand], real, rtol=1e-3, atol=1e-3)
-        rec = score_frames(system, params, current_recon, recon[cand], tokens)
-        np.testing.assert_allclose(out["score_reconstructed"][1, cand], rec, rtol=1e-3, atol=1e-3)
+    cands = np.array([0, SAMPLES])  # a policy sample and a primitive
+
+    @jax.jit  # one program: eager MJX and model calls dispatch op by op (minutes on CPU)
+    def recompute(state, actions):
+        obs = env.observe(state)
+        images, progress = true_rollouts(env, state, actions)
+        encode = lambda im: system.vision.encode(params.vision, im)  # noqa: E731
+        recon = decode_view(system, params, jax.vmap(jax.vmap(encode))(images), v)
+        current_recon = decode_view(system, params, encode(obs.images)[None, None], v)[0, 0]
+        real = jax.vmap(lambda clip: score_frames(system, params, obs.images[v], clip, tokens))(images[:, :, v])
+        rec = jax.vmap(lambda clip: score_frames(system, params, current_recon, clip, tokens))(recon)
+        return obs.images[v], images[:, :, v], progress[:, -1] - env.privileged(state).progress, real, rec
+
+    current, real_frames, gain, real, rec = jax.device_get(recompute(state, jnp.asarray(out["actions"][1, cands])))
+    # a separately compiled program may round a pixel differently
+    np.testing.assert_allclose(np.asarray(current, int), np.asarray(out["current"][1], int), atol=1)
+    np.testing.assert_allclose(np.asarray(real_frames, int), np.asarray(out["real"][1, cands], int), atol=1)
+    np.testing.assert_allclose(out["gain"][1, cands], gain, atol=1e-6)
+    np.testing.assert_allclose(out["score_real"][1, cands], real, rtol=1e-3, atol=1e-3)
+    np.testing.assert_allclose(out["score_reconstructed"][1, cands], rec, rtol=1e-3, atol=1e-3)
 
 
 def test_score_horizon_clip_scores_sum_to_the_probe_scores(probed):
