@@ -19,7 +19,8 @@ each its own jitted function fed with the previous stage's outputs (computed bef
 Each: median / p90 of ``calls`` calls after ``warmup``, ``block_until_ready``. The stages do not add
 up exactly to ``steer_step`` (one program fuses across stage boundaries and skips host dispatches).
 Closed loop: ``eval.closed_loop.run_episodes`` with ``envs`` environments in one batch (one compiled
-episode program per batch size): episodes/s = envs / wall seconds of a second (compiled) run.
+episode program per batch size), run ``--env-chunk`` at a time inside that program (bounded memory):
+episodes/s = envs / wall seconds of a second (compiled) run.
 Writes results/latency.json (+ .md), rewritten after every measurement (a run cut short keeps
 what it measured).
 """
@@ -45,6 +46,8 @@ class Args:
     envs: tuple[int, ...] = (64, 256, 1024)
     episode_length: int | None = None  # control steps per episode (default: the preset's)
     episode_repeats: int = 1  # timed closed-loop runs per batch size (after the compiling one)
+    env_chunk: int | None = 256  # closed loop: environments run at once inside the program (None: all;
+    # the sim preset needs ~300 MB each, so 1024 at once ran out of memory on an H200)
     stages: tuple[str, ...] = STAGES  # which of STAGES to time (empty: closed loop only)
     seed: int = 0
     results: str = "results"
@@ -141,7 +144,7 @@ def episode_row(args: Args, cfg, system, params, env, tokenizer, envs: int) -> d
 
     steer_cfg, meth = pl.method_config("full", cfg.steer)
     run = lambda seed: run_episodes(env, system, params, steer_cfg, cfg.execute_steps, tokenizer, meth,  # noqa: E731
-                                    envs, seed=seed, batch=envs)
+                                    envs, seed=seed, batch=envs, env_chunk=args.env_chunk)
     t0 = time.perf_counter()
     res = run(args.seed)
     first = time.perf_counter() - t0
@@ -152,7 +155,7 @@ def episode_row(args: Args, cfg, system, params, env, tokenizer, envs: int) -> d
         walls.append(time.perf_counter() - t0)
     wall = float(np.median(walls))
     steer_steps = env.cfg.episode_length // cfg.execute_steps
-    row = {"variant": "closed_loop", "envs": envs, "episodes_per_s": envs / wall,
+    row = {"variant": "closed_loop", "envs": envs, "env_chunk": args.env_chunk, "episodes_per_s": envs / wall,
            "steering_steps_per_s": envs * steer_steps / wall, "control_steps_per_s": envs * env.cfg.episode_length / wall,
            "median_ms": 1000.0 * wall, "p90_ms": 1000.0 * float(np.percentile(walls, 90)), "calls": len(walls),
            "first_call_s": first, "episode_length": env.cfg.episode_length,

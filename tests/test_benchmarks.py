@@ -113,8 +113,9 @@ def test_latency_runs(tmp_path, monkeypatch):
 
     calls = []
 
-    def fake_run_episodes(env, system, params, steer_cfg, execute_steps, tokenizer, meth, n, seed=0, batch=256):
-        calls.append((n, batch))
+    def fake_run_episodes(env, system, params, steer_cfg, execute_steps, tokenizer, meth, n, seed=0, batch=256,
+                          env_chunk=None):
+        calls.append((n, batch, env_chunk))
         return closed_loop.EpisodeResult(
             success=np.zeros(n, bool), contact=np.zeros(n, bool), steps_to_success=np.zeros(n, np.int32),
             final_progress=np.zeros(n), target_object=np.zeros(n, np.int32), chosen_source=np.zeros((n, 1), np.int32),
@@ -124,12 +125,13 @@ def test_latency_runs(tmp_path, monkeypatch):
     lat = load_script("experiments/latency.py")
     stages = tuple(s for s in lat.STAGES if s != "steer_step")
     lat.main(lat.Args(preset="tiny", calls=1, warmup=0, envs=(2, 3), episode_length=5, stages=stages,
-                      results=str(tmp_path)))
+                      env_chunk=2, results=str(tmp_path)))
     data = read(tmp_path, "latency")
     assert {r["variant"] for r in data["rows"] if "envs" not in r} == set(stages)
     eps = [r for r in data["rows"] if "envs" in r]
     assert [r["envs"] for r in eps] == [2, 3] and all(r["episodes_per_s"] > 0 for r in eps)
-    assert calls == [(2, 2), (2, 2), (3, 3), (3, 3)]  # one compiling run + one timed run per batch size
+    assert calls == [(2, 2, 2), (2, 2, 2), (3, 3, 2), (3, 3, 2)]  # one compiling run + one timed run per batch size
+    assert all(r["env_chunk"] == 2 for r in eps)
     assert set(data["summary"]["episodes_per_s"]) == {"2", "3"}
     with pytest.raises(ValueError, match="stages"):
         lat.main(lat.Args(preset="tiny", stages=("warp_drive",), envs=(), results=str(tmp_path)))

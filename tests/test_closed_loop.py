@@ -64,5 +64,11 @@ def test_one_steered_episode_end_to_end(setup):
     hist = summary["chosen_source"]  # every executed choice counted once: policy, then each primitive
     assert list(hist)[0] == "policy" and len(hist) == 9 and sum(hist.values()) == res.chosen_source.size
     assert hist["policy"] == int((res.chosen_source < 100).sum())
+    # the same episodes one environment at a time inside the program (lax.map over the batch)
+    chunked = run_episodes(env, system, params, steer_cfg, cfg.execute_steps, tok, [full, method("policy")[1], full],
+                           3, seed=0, rng_index=np.array([0, 0, 1]), env_chunk=1)
+    np.testing.assert_array_equal(chunked.chosen_source, res.chosen_source)
+    np.testing.assert_array_equal(chunked.success, res.success)
+    np.testing.assert_allclose(chunked.scores, res.scores, rtol=1e-4, atol=1e-5)
     with pytest.raises(ValueError, match="num_samples: expected in \\[1, 2\\], got 3"):
         run_episodes(env, system, params, steer_cfg, cfg.execute_steps, tok, full, 1, num_samples=3)

@@ -95,18 +95,33 @@ def make_episode(env, system: SteerSystem, steer_cfg: SteerConfig, execute_steps
 
 
 @functools.lru_cache(maxsize=8)
-def compiled_episodes(env, system: SteerSystem, steer_cfg: SteerConfig, execute_steps: int, record: bool):
+def compiled_episodes(env, system: SteerSystem, steer_cfg: SteerConfig, execute_steps: int, record: bool,
+                      env_chunk: int | None = None):
     """The jitted episode batch ``run(params, rngs[B], tokens_table, num_samples, methods[B])``,
-    cached so repeated runs (other K, other methods, other seeds) reuse one compile."""
+    cached so repeated runs (other K, other methods, other seeds) reuse one compile.
+
+    ``env_chunk``: None runs all B environments as one vmapped batch; an int runs them
+    ``env_chunk`` at a time inside the same program (``lax.map`` with that batch size), which
+    bounds the working memory (the sim preset needs ~300 MB per environment, mostly the world
+    model's KV rings for 13 candidates: 1024 environments at once do not fit an H200)."""
     episode = make_episode(env, system, steer_cfg, execute_steps, record)
-    return jax.jit(jax.vmap(episode, in_axes=(None, 0, None, None, 0)))
+    if env_chunk is None:
+        return jax.jit(jax.vmap(episode, in_axes=(None, 0, None, None, 0)))
+
+    def run(params, rngs, tokens_table, num_samples, meths):
+        return jax.lax.map(lambda x: episode(params, x[0], tokens_table, num_samples, x[1]), (rngs, meths),
+                           batch_size=env_chunk)
+
+    return jax.jit(run)
 
 
 def run_episodes(env, system: SteerSystem, params: SteerParams, steer_cfg: SteerConfig, execute_steps: int,
                  tokenizer: text_lib.Tokenizer, methods: Method | list[Method], num_episodes: int, seed: int = 0,
                  num_samples: int | None = None, batch: int = 256, record: bool = False,
-                 rng_index: np.ndarray | None = None) -> EpisodeResult:
-    """Runs ``num_episodes`` episodes, ``batch`` environments at a time (one compile); numpy results.
+                 rng_index: np.ndarray | None = None, env_chunk: int | None = None) -> EpisodeResult:
+    """Runs ``num_episodes`` episodes, ``batch`` environments per call (one compile); numpy results.
+    ``env_chunk``: run each call's environments that many at a time inside the program (see
+    ``compiled_episodes``); None: all at once.
 
     ``methods``: one ``Method`` for every episode, or a list with one per episode (then
     ``num_episodes`` must equal its length): episode i runs ``methods[i]``.
@@ -118,6 +133,9 @@ def run_episodes(env, system: SteerSystem, params: SteerParams, steer_cfg: Steer
     num_samples = steer_cfg.max_samples if num_samples is None else num_samples
     if not 1 <= num_samples <= steer_cfg.max_samples:
         raise ValueError(f"num_samples: expected in [1, {steer_cfg.max_samples}], got {num_samples}")
+    if env_chunk is not None and (isinstance(env_chunk, bool) or not isinstance(env_chunk, (int, np.integer))
+                                  or env_chunk < 1):
+        raise ValueError(f"env_chunk: expected None or an int >= 1, got {env_chunk!r}")
     if isinstance(methods, list):
         if len(methods) != num_episodes:
             raise ValueError(f"methods: expected one per episode ({num_episodes}), got {len(methods)}")
@@ -125,12 +143,13 @@ def run_episodes(env, system: SteerSystem, params: SteerParams, steer_cfg: Steer
     else:
         per_episode = jax.tree.map(lambda x: jnp.broadcast_to(x, (num_episodes,)), methods)
     table = jnp.asarray(instruction_table(env, tokenizer))
-    run = compiled_episodes(env, system, steer_cfg, execute_steps, record)
+    batch = min(batch, num_episodes)
+    run = compiled_episodes(env, system, steer_cfg, execute_steps, record,
+                            None if env_chunk is None or env_chunk >= batch else int(env_chunk))
     rng_index = np.arange(num_episodes) if rng_index is None else np.asarray(rng_index)
     if rng_index.shape != (num_episodes,):
         raise ValueError(f"rng_index: expected shape ({num_episodes},), got {rng_index.shape}")
     rngs = jax.random.split(jax.random.key(seed), int(rng_index.max()) + 1)[rng_index]
-    batch = min(batch, num_episodes)
     outs = []
     for start in range(0, num_episodes, batch):
         idx = np.arange(start, start + batch) % num_episodes  # the last batch wraps: one compiled shape
