@@ -105,6 +105,19 @@ def test_wm_train_throughput_runs(tmp_path):
     assert res["summary"]["params"] > 0
 
 
+def test_step_memory_reports_every_stage(tmp_path):
+    sm = load_script("benchmarks/step_memory.py")
+    sm.main(sm.Args(preset="tiny", envs=(1, 2), results=str(tmp_path)))
+    data = json.loads((tmp_path / "step_memory.json").read_text())  # not a timing file: no median_ms
+    assert {"meta", "rows", "summary"} <= set(data) and (tmp_path / "step_memory.md").exists()
+    assert [(r["variant"], r["envs"]) for r in data["rows"]] == [
+        ("rollout", 1), ("decode", 1), ("value", 1), ("steer_step", 1), ("steer_step", 2)]
+    assert all(r["temp_mib"] >= 0 and r["output_mib"] >= 0 for r in data["rows"])
+    assert data["summary"]["steer_step_mib_per_env"] > 0  # a second environment costs memory
+    with pytest.raises(ValueError, match="--envs: expected counts >= 1"):
+        sm.Args(envs=(0,))
+
+
 def test_latency_runs(tmp_path, monkeypatch):
     """The stages on the tiny preset; the closed-loop part with ``run_episodes`` stubbed (the real
     one is tested in test_closed_loop; its CPU compile alone takes minutes). The one-jit
