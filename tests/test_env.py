@@ -16,6 +16,10 @@ from dreamsteer_jax.sim.scene import PAD_GEOMS, PANDA_XML, build_scene
 from dreamsteer_jax.sim.tasks import get_task
 from dreamsteer_jax.types import VIEWS
 
+# test_closed_loop (collected first, same worker) compiles this env's reset, step and observe: here
+# they load from the persistent compilation cache instead of compiling again.
+pytestmark = pytest.mark.xdist_group("closed_loop")
+
 
 @pytest.fixture(scope="module")
 def env():
