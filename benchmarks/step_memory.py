@@ -57,7 +57,8 @@ def main(args: Args) -> None:
     z = jax.ShapeDtypeStruct((c, h, *z0.shape), z0.dtype)
     actions = jax.ShapeDtypeStruct((c, h, 7), jnp.float32)
     size = obs.images.shape[-3:]
-    clips = jax.ShapeDtypeStruct((c, h + 1, *size), jnp.uint8)
+    current = jax.ShapeDtypeStruct(size, jnp.uint8)
+    frames = jax.ShapeDtypeStruct((c, h, *size), jnp.uint8)
     steer = pl.make_steer(system, steer_cfg)
     k = jnp.int32(steer_cfg.max_samples)
 
@@ -69,8 +70,8 @@ def main(args: Args) -> None:
     stages = [
         ("rollout", 1, lambda o, z0, a: pl.imagine_latents(system, params, o, z0, a), (obs, z0, actions)),
         ("decode", 1, lambda z: pl.decode_view(system, params, z, view), (z,)),
-        ("value", 1, lambda cl: jax.vmap(system.value.trajectory_score, in_axes=(None, 0, None))(
-            params.value, cl, tokens), (clips,)),
+        ("value", 1, lambda cur, f: jax.vmap(lambda fc: pl.score_frames(system, params, cur, fc, tokens))(f),
+         (current, frames)),
         *[("steer_step", n, *steer_envs(n)) for n in args.envs],
     ]
     rows = []
@@ -83,7 +84,7 @@ def main(args: Args) -> None:
         rows.append(row)
         print(f"{name:>10} x{n}: temp {row['temp_mib']:.1f} MiB, output {row['output_mib']:.1f} MiB", flush=True)
     steps = sorted((r for r in rows if r["variant"] == "steer_step"), key=lambda r: r["envs"])
-    summary = {"device": jax.devices()[0].device_kind, "horizon": h}
+    summary = {"horizon": h}
     if len(steps) > 1:  # the growth per environment: what one more environment in the batch costs
         a, b = steps[0], steps[-1]
         summary["steer_step_mib_per_env"] = (b["temp_mib"] - a["temp_mib"]) / (b["envs"] - a["envs"])

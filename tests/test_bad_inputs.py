@@ -339,7 +339,7 @@ def test_run_episodes_rejects_counts(tiny, env):
         run_episodes(env, system, params, sc, 5, TOK, meth, 0)
     with pytest.raises(ValueError, match=r"execute_steps: expected in \[1, 10\], got 11"):
         run_episodes(env, system, params, sc, 11, TOK, meth, 2)
-    with pytest.raises(ValueError, match=r"env_chunk: expected None or an int >= 1, got 0"):
+    with pytest.raises(ValueError, match=r"env_chunk: expected an int in \[1, inf\], got 0"):
         run_episodes(env, system, params, sc, 5, TOK, meth, 2, env_chunk=0)
 
 

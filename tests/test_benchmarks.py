@@ -27,11 +27,11 @@ def load_script(rel: str):
     return mod
 
 
-def read(results: Path, name: str) -> dict:
+def read(results: Path, name: str, row_keys=("variant", "median_ms", "calls")) -> dict:
     data = json.loads((results / f"{name}.json").read_text())
     assert {"meta", "rows", "summary"} <= set(data) and (results / f"{name}.md").exists()
     for row in data["rows"]:
-        assert {"variant", "median_ms", "calls"} <= set(row)
+        assert set(row_keys) <= set(row)
     return data
 
 
@@ -108,8 +108,7 @@ def test_wm_train_throughput_runs(tmp_path):
 def test_step_memory_reports_every_stage(tmp_path):
     sm = load_script("benchmarks/step_memory.py")
     sm.main(sm.Args(preset="tiny", envs=(1, 2), results=str(tmp_path)))
-    data = json.loads((tmp_path / "step_memory.json").read_text())  # not a timing file: no median_ms
-    assert {"meta", "rows", "summary"} <= set(data) and (tmp_path / "step_memory.md").exists()
+    data = read(tmp_path, "step_memory", row_keys=("variant", "envs", "temp_mib"))  # not a timing file
     assert [(r["variant"], r["envs"]) for r in data["rows"]] == [
         ("rollout", 1), ("decode", 1), ("value", 1), ("steer_step", 1), ("steer_step", 2)]
     assert all(r["temp_mib"] >= 0 and r["output_mib"] >= 0 for r in data["rows"])

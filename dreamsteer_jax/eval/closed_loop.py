@@ -21,6 +21,7 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Bool, Float, Int, UInt8
 
+from dreamsteer_jax.checks import check_int
 from dreamsteer_jax.eval.metrics import rate_row
 from dreamsteer_jax.models import text as text_lib
 from dreamsteer_jax.steer.candidates import source_groups
@@ -102,8 +103,9 @@ def compiled_episodes(env, system: SteerSystem, steer_cfg: SteerConfig, execute_
 
     ``env_chunk``: None runs all B environments as one vmapped batch; an int runs them
     ``env_chunk`` at a time inside the same program (``lax.map`` with that batch size), which
-    bounds the working memory (the sim preset needs ~300 MB per environment, mostly the world
-    model's KV rings for 13 candidates: 1024 environments at once do not fit an H200)."""
+    bounds the working memory (the sim preset's steering step needs ~300 MiB more per environment,
+    nearly all of it the world-model rollout of 13 candidates, benchmarks/step_memory.py: 1024
+    environments at once do not fit an H200)."""
     episode = make_episode(env, system, steer_cfg, execute_steps, record)
     if env_chunk is None:
         return jax.jit(jax.vmap(episode, in_axes=(None, 0, None, None, 0)))
@@ -133,9 +135,8 @@ def run_episodes(env, system: SteerSystem, params: SteerParams, steer_cfg: Steer
     num_samples = steer_cfg.max_samples if num_samples is None else num_samples
     if not 1 <= num_samples <= steer_cfg.max_samples:
         raise ValueError(f"num_samples: expected in [1, {steer_cfg.max_samples}], got {num_samples}")
-    if env_chunk is not None and (isinstance(env_chunk, bool) or not isinstance(env_chunk, (int, np.integer))
-                                  or env_chunk < 1):
-        raise ValueError(f"env_chunk: expected None or an int >= 1, got {env_chunk!r}")
+    if env_chunk is not None:
+        env_chunk = check_int(env_chunk, "env_chunk", low=1)
     if isinstance(methods, list):
         if len(methods) != num_episodes:
             raise ValueError(f"methods: expected one per episode ({num_episodes}), got {len(methods)}")
@@ -144,8 +145,9 @@ def run_episodes(env, system: SteerSystem, params: SteerParams, steer_cfg: Steer
         per_episode = jax.tree.map(lambda x: jnp.broadcast_to(x, (num_episodes,)), methods)
     table = jnp.asarray(instruction_table(env, tokenizer))
     batch = min(batch, num_episodes)
+    # a chunk as large as the batch is the plain vmapped batch: one cached program for both
     run = compiled_episodes(env, system, steer_cfg, execute_steps, record,
-                            None if env_chunk is None or env_chunk >= batch else int(env_chunk))
+                            None if env_chunk is None or env_chunk >= batch else env_chunk)
     rng_index = np.arange(num_episodes) if rng_index is None else np.asarray(rng_index)
     if rng_index.shape != (num_episodes,):
         raise ValueError(f"rng_index: expected shape ({num_episodes},), got {rng_index.shape}")
