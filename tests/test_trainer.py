@@ -326,3 +326,20 @@ def test_time_limit_fits_the_schedule():
     assert fitted[-1]["step"] < cfg.steps and plain[-1]["step"] < cfg.steps
     assert fitted[-1]["lr"] < 0.4 * cfg.lr
     assert plain[-1]["lr"] > 0.6 * cfg.lr
+
+
+def test_time_limit_rate_leaves_out_a_new_objectives_compile():
+    """A curriculum that switches objective inside the rate window (a warm start past the
+    teacher-forcing phase) compiles the new objective there; that compile must not be read as
+    slow steps, or the fitted schedule shrinks to a fraction of what the time limit allows."""
+    import time as time_lib
+
+    def slow_to_trace(model, batch, rng):
+        time_lib.sleep(1.5)  # runs while tracing only: a stand-in for a long compile
+        return mse(model, batch, rng)
+
+    cfg = TrainConfig(steps=300, batch_size=8, lr=1e-2, warmup_steps=5, log_every=50, ckpt_every=1000,
+                      time_limit_s=8.0)
+    _, history = fit(Tiny(nnx.Rngs(0)), {"mse": mse, "slow": slow_to_trace}, lambda s: "mse" if s < 4 else "slow",
+                     get_batch, cfg, None, progress=False)
+    assert history[-1]["step"] == cfg.steps

@@ -410,9 +410,11 @@ def fit(
 
     updates = compiled_updates(cfg.steps)
     end = cfg.steps  # the step the run (and its schedule) ends at; shrinks to fit a time limit
-    # Timed steps for the rate estimate: from the end of the first (compiling) step.
+    # Timed steps for the rate estimate: from the end of the first (compiling) step. A step whose
+    # objective runs for the first time (a curriculum switching objectives inside the window, e.g.
+    # a warm start past the teacher-forcing phase) compiles; its time is left out of the rate.
     rate_steps = max(5, min(50, (cfg.steps - start) // 20))
-    t_timed = None
+    t_timed, t_compiling, n_compiling, compiled = None, 0.0, 0, set()
     # Multi-device CPU collectives abort with a rendezvous timeout if dispatch runs far ahead.
     sync_each_step = mesh is not None and mesh.size > 1 and mesh.devices.flat[0].platform == "cpu"
     base_key = jax.random.key(cfg.seed)
@@ -436,7 +438,17 @@ def fit(
             if step == start:
                 _check_batch(raw, step)
             batch = shd.shard_batch(raw, mesh)
+            timing = t_timed is not None and end == cfg.steps
+            first_call = name not in compiled
+            if timing and first_call:
+                jax.block_until_ready(state)
+                t_first = time.perf_counter()
             state, health, metrics = updates[name](state, health, batch, jax.random.fold_in(base_key, step))
+            if timing and first_call:
+                metrics["loss"].block_until_ready()
+                t_compiling += time.perf_counter() - t_first
+                n_compiling += 1
+            compiled.add(name)
             if sync_each_step:
                 metrics["loss"].block_until_ready()
             if cfg.nonfinite == "raise" and float(metrics["nonfinite"]):
@@ -451,7 +463,7 @@ def fit(
                 elif done == start + 1 + rate_steps:
                     metrics["loss"].block_until_ready()
                     now = time.perf_counter()
-                    rate = rate_steps / (now - t_timed)
+                    rate = max(rate_steps - n_compiling, 1) / max(now - t_timed - t_compiling, 1e-6)
                     # leave room for recompiling each objective once (about as long as step one took)
                     fit_end = steps_that_fit(done, cfg.steps, rate, deadline - now - (t_timed - t_begin) * len(updates))
                     if fit_end < cfg.steps:
