@@ -23,6 +23,9 @@ import tyro
 
 LEARNED = ("policy", "policy+steer", "random", "primitives+steer", "full")
 ORACLES = ("oracle_world", "oracle_all")
+# Run order of Table 2 when a GPU call may be cut: the headline pair (base vs full) first, then the
+# oracles that attribute its failures, then the ablations. Rows are written in the paper's order.
+OOD_RUN_ORDER = (("policy", "full"), ORACLES, ("policy+steer", "primitives+steer", "random"))
 
 
 @dataclasses.dataclass(frozen=True)
@@ -95,6 +98,12 @@ def run_table(env, system, params, cfg, tokenizer, methods, episodes_per_object,
     return rows, wall
 
 
+def paper_order(rows):
+    """``rows`` sorted by method in the tables' order (LEARNED, then ORACLES), stable within one."""
+    order = {m: i for i, m in enumerate(LEARNED + ORACLES)}
+    return sorted(rows, key=lambda r: order.get(r["method"], len(order)))
+
+
 def average_rows(rows, key="successes"):
     """Per-method pooled row over objects (the tables' "average" column)."""
     from dreamsteer_jax.eval.metrics import rate_row
@@ -130,6 +139,7 @@ def main(args: Args) -> None:
         walls = {}
 
         def write_ood(rows):
+            rows = paper_order(rows)
             avg = average_rows(rows)
             summary = {r["method"]: {"rate": r["rate"], "ci95": r["ci95"]} for r in avg}
             summary.update(wall_learned_s=walls.get("learned", 0.0), wall_oracles_s=walls.get("oracles", 0.0),
@@ -138,13 +148,18 @@ def main(args: Args) -> None:
             write_results("ood_objects", rows + avg, summary, meta("ood_objects", t0), args.results, columns=cols)
             return summary
 
-        rows, walls["learned"] = run_table(env, system, params, cfg, tok, LEARNED, eps, "world_model", args.batch,
-                                           args.seed, on_rows=write_ood)
-        if o_trials:
-            eps_o = {o: i[:o_trials] for o, i in eps.items()}
-            orows, walls["oracles"] = run_table(env, system, params, cfg, tok, ORACLES, eps_o, "oracle", args.batch,
-                                                args.seed, on_rows=lambda r: write_ood(rows + r))
-            rows += orows
+        rows = []
+        for methods in OOD_RUN_ORDER:
+            oracle = methods == ORACLES
+            if oracle and not o_trials:
+                continue
+            done = list(rows)
+            new_rows, wall = run_table(env, system, params, cfg, tok, methods,
+                                       {o: i[:o_trials] for o, i in eps.items()} if oracle else eps,
+                                       "oracle" if oracle else "world_model", args.batch, args.seed,
+                                       on_rows=lambda r, done=done: write_ood(done + r))
+            walls["oracles" if oracle else "learned"] = walls.get("oracles" if oracle else "learned", 0.0) + wall
+            rows += new_rows
         print(write_ood(rows), flush=True)
 
     if "instruction_following" in args.tables:
