@@ -205,9 +205,11 @@ def has_bundle(path: str | os.PathLike | None, preset: str) -> bool:
     return (path / "bundle.json").exists() and all((path / c).is_dir() for c in COMPONENTS)
 
 
-def random_bundle(preset: str, seed: int = 0) -> tuple[Config, SteerSystem, SteerParams]:
-    """Randomly initialised models of a preset (tests, speed benchmarks)."""
-    cfg = get_config(preset)
+def random_bundle(preset: str, seed: int = 0, overrides: tuple[str, ...] | list[str] = ()
+                  ) -> tuple[Config, SteerSystem, SteerParams]:
+    """Randomly initialised models of a preset with ``overrides`` (``configs.get_config``; tests,
+    speed benchmarks)."""
+    cfg = get_config(preset, overrides)
     k = jax.random.split(jax.random.key(seed), 4)
     policy = policy_lib.FlowPolicy(cfg.policy)
     vision = vision_lib.ConvTokenizer(cfg.vision)

@@ -49,6 +49,8 @@ class Args:
     env_chunk: int | None = 256  # closed loop: environments run at once inside the program (None: all;
     # the sim preset needs ~300 MB each, so 1024 at once ran out of memory on an H200)
     stages: tuple[str, ...] = STAGES  # which of STAGES to time (empty: closed loop only)
+    # "path=value" config edits, e.g. steer.world_model_dtype=bfloat16 (a bf16 rollout: half its memory)
+    override: tuple[str, ...] = ()
     seed: int = 0
     results: str = "results"
 
@@ -98,7 +100,8 @@ def stage_rows(args: Args, cfg, system, params, env, tokenizer, rows: list[dict]
                                 gripper_command_of(obs.gripper_width, steer_cfg.open_width))
 
     encode = jax.jit(lambda params, images: system.vision.encode(params.vision, images))
-    rollout = jax.jit(lambda params, obs, z0, actions: pl.imagine_latents(system, params, obs, z0, actions))
+    rollout = jax.jit(lambda params, obs, z0, actions: pl.imagine_latents(system, params, obs, z0, actions,
+                                                                                   steer_cfg.world_model_dtype))
 
     @jax.jit
     def decode(params, z0, z):
@@ -179,9 +182,9 @@ def main(args: Args) -> None:
         raise ValueError(f"--stages: unknown {unknown}; valid: {list(STAGES)}")
     t_start = time.time()
     if args.checkpoints:
-        cfg, system, params = load_bundle(args.checkpoints, args.preset)
+        cfg, system, params = load_bundle(args.checkpoints, args.preset, args.override)
     else:
-        cfg, system, params = random_bundle(args.preset, args.seed)
+        cfg, system, params = random_bundle(args.preset, args.seed, args.override)
     env_cfg = cfg.env if args.episode_length is None else dataclasses.replace(cfg.env, episode_length=args.episode_length)
     env = make_env(args.task, env_cfg)
     tokenizer = text_lib.Tokenizer.from_config(cfg.policy.text)

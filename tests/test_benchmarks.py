@@ -109,12 +109,19 @@ def test_step_memory_reports_every_stage(tmp_path):
     sm = load_script("benchmarks/step_memory.py")
     sm.main(sm.Args(preset="tiny", envs=(1, 2), results=str(tmp_path)))
     data = read(tmp_path, "step_memory", row_keys=("variant", "envs", "temp_mib"))  # not a timing file
-    assert [(r["variant"], r["envs"]) for r in data["rows"]] == [
-        ("rollout", 1), ("decode", 1), ("value", 1), ("steer_step", 1), ("steer_step", 2)]
+    assert [(r["variant"], r["world_model_dtype"], r["envs"]) for r in data["rows"]] == [
+        ("decode", "-", 1), ("value", "-", 1),
+        ("rollout", "float32", 1), ("steer_step", "float32", 1), ("steer_step", "float32", 2),
+        ("rollout", "bfloat16", 1), ("steer_step", "bfloat16", 1), ("steer_step", "bfloat16", 2)]
     assert all(r["temp_mib"] >= 0 and r["output_mib"] >= 0 for r in data["rows"])
-    assert data["summary"]["steer_step_mib_per_env"] > 0  # a second environment costs memory
+    per_env = data["summary"]["steer_step_mib_per_env"]
+    assert per_env["float32"] > 0 and per_env["bfloat16"] > 0  # a second environment costs memory
+    rollout = {r["world_model_dtype"]: r["temp_mib"] for r in data["rows"] if r["variant"] == "rollout"}
+    assert rollout["bfloat16"] < rollout["float32"]  # bf16 KV rings and activations
     with pytest.raises(ValueError, match="--envs: expected counts >= 1"):
         sm.Args(envs=(0,))
+    with pytest.raises(ValueError, match="--world-model-dtypes: expected some of"):
+        sm.Args(world_model_dtypes=("float16",))
 
 
 def test_latency_runs(tmp_path, monkeypatch):

@@ -110,6 +110,23 @@ def test_score_chunk_does_not_change_scores(system_and_params, full_step):
         assert int(other.chosen) == int(ref.chosen)
 
 
+def test_bf16_rollout_matches_float32_within_bf16_tolerance(system_and_params):
+    """SteerConfig.world_model_dtype="bfloat16" rolls out in bf16 (parameters and context cast
+    inside the step) and returns float32 latents close to the float32 rollout."""
+    from dreamsteer_jax.steer.pipeline import imagine_latents
+
+    system, params = system_and_params
+    obs = _obs()
+    z0 = system.vision.encode(params.vision, obs.images)
+    actions = 0.01 * jax.random.normal(jax.random.key(5), (3, 4, 7))
+    run = jax.jit(lambda d: imagine_latents(system, params, obs, z0, actions, d), static_argnums=0)
+    ref, low = run("float32"), run("bfloat16")
+    assert low.dtype == jnp.float32 and low.shape == ref.shape
+    scale = float(jnp.std(ref))
+    assert float(jnp.max(jnp.abs(low - ref))) < 0.1 * scale  # bf16 keeps ~3 significant digits
+    assert float(jnp.max(jnp.abs(low - ref))) > 0.0  # it did run in a lower precision
+
+
 @pytest.mark.parametrize("name", ["policy", "random", "primitives+steer"])
 def test_method_flags(system_and_params, full_step, name):
     _, params = system_and_params
@@ -140,3 +157,5 @@ def test_config_errors():
         method_config("full", scorer="imagine")
     with pytest.raises(ValueError, match="max_samples: expected >= 1, got 0"):
         method_config("full", max_samples=0)
+    with pytest.raises(ValueError, match="world_model_dtype: expected one of .*got 'float16'"):
+        method_config("full", world_model_dtype="float16")

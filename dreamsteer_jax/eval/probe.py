@@ -53,7 +53,7 @@ def make_probe(env, system: SteerSystem, cfg: SteerConfig):
         encode = lambda im: system.vision.encode(params.vision, im)  # noqa: E731
         z_true = jax.vmap(jax.vmap(encode))(images)
         z0 = encode(obs.images)
-        z_hat = imagine_latents(system, params, obs, z0, cands.actions)
+        z_hat = imagine_latents(system, params, obs, z0, cands.actions, cfg.world_model_dtype)
         w = obs.view_mask.astype(jnp.float32)[:, None, None]  # [V, 1, 1]
         denom = jnp.sum(w) * z0.shape[-2] * z0.shape[-1]
         # latent MSE over the present views of frames [..., V, P, Dx] -> [...]

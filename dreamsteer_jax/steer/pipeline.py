@@ -38,6 +38,7 @@ from dreamsteer_jax.steer.selectors import select_by_index, selector_index
 from dreamsteer_jax.types import Candidates, Observation, StepOut
 
 SCORERS = ("world_model", "oracle", "none")
+WORLD_MODEL_DTYPES = ("float32", "bfloat16")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -61,6 +62,10 @@ class SteerConfig:
     # the default takes one candidate at a time (lax.map); 0 scores all at once (vmap), the lowest
     # latency for a single environment.
     score_chunk: int = 1
+    # Precision of the world-model rollout: "bfloat16" casts its parameters and the context
+    # latents inside the step (bf16 matmuls with float32 accumulation, bf16 KV rings: the rollout
+    # holds most of a step's memory, results/step_memory.md); the imagined latents return as float32.
+    world_model_dtype: str = "float32"
 
     def __post_init__(self):
         if self.max_samples < 1:
@@ -69,6 +74,9 @@ class SteerConfig:
             raise ValueError(f"SteerConfig.horizon: expected >= 1, got {self.horizon}")
         if self.scorer not in SCORERS:
             raise ValueError(f"SteerConfig.scorer: expected one of {SCORERS}, got {self.scorer!r}")
+        if self.world_model_dtype not in WORLD_MODEL_DTYPES:
+            raise ValueError(f"SteerConfig.world_model_dtype: expected one of {WORLD_MODEL_DTYPES}, "
+                             f"got {self.world_model_dtype!r}")
         if self.score_chunk < 0:
             raise ValueError(f"SteerConfig.score_chunk: expected >= 0 (0 = all candidates at once), got {self.score_chunk}")
 
@@ -154,16 +162,21 @@ def to_uint8(x: Float[Array, "..."]) -> UInt8[Array, "..."]:
 
 
 def imagine_latents(system: SteerSystem, params: SteerParams, obs: Observation, z0: Float[Array, "V P Dx"],
-                    actions: Float[Array, "C H 7"]) -> Float[Array, "C H V P Dx"]:
+                    actions: Float[Array, "C H 7"], dtype: str = "float32") -> Float[Array, "C H V P Dx"]:
     """World-model rollouts of every candidate from one shared context frame: the observation,
-    whose encoding ``z0`` the caller computes (and may reuse)."""
+    whose encoding ``z0`` the caller computes (and may reuse). ``dtype``: the rollout's precision
+    (``SteerConfig.world_model_dtype``); the result is float32 either way."""
+    wm_params = params.world_model
+    if dtype != "float32":
+        wm_params, z0 = wm_lib.cast_params(wm_params, jnp.dtype(dtype)), z0.astype(dtype)
     context_controls = {
         "actions": jnp.zeros((0, actions.shape[-1]), actions.dtype),
         "ee_pos": obs.ee_pos[None],
         "ee_quat": obs.ee_quat[None],
         "gripper_width": obs.gripper_width[None],
     }
-    return wm_lib.rollout_candidates(params.world_model, z0[None], context_controls, actions, obs.view_mask)
+    out = wm_lib.rollout_candidates(wm_params, z0[None], context_controls, actions, obs.view_mask)
+    return out.astype(jnp.float32)
 
 
 def decode_frame_view(system: SteerSystem, params: SteerParams, zt: Float[Array, "V P Dx"], view: int
@@ -215,7 +228,8 @@ def score_candidates(system: SteerSystem, cfg: SteerConfig, params: SteerParams,
     current = obs.images[view]
     if cfg.scorer == "world_model":
         z0 = system.vision.encode(params.vision, obs.images)  # [V, P, Dx]
-        per_candidate = imagine_latents(system, params, obs, z0, cands.actions)  # [C, H, V, P, Dx]
+        per_candidate = imagine_latents(system, params, obs, z0, cands.actions,
+                                        cfg.world_model_dtype)  # [C, H, V, P, Dx]
         if cfg.reconstruct_current:
             current = decode_frame_view(system, params, z0, view)
         frames_of = jax.vmap(lambda zt: decode_frame_view(system, params, zt, view))  # [H, ...] -> [H, h, w, 3]
