@@ -17,7 +17,11 @@ set -o pipefail
 R=/tmp/results; mkdir -p $R
 STAGES=${STAGES:-"build probe fit policy ood instruction proposal latency bench"}
 BUNDLE=${BUNDLE:-/tmp/sim_bundle}
-pack() { tar -C /tmp -cf "$OUT/results.tar" results; }
+pack() { tar -C /tmp -cf "$OUT/results.tar.tmp" results && mv "$OUT/results.tar.tmp" "$OUT/results.tar"; }
+# also every 30 s: a call cut by the device's own time limit (not a stage's) still returns the rows
+# written so far (the table scripts rewrite their files after every method)
+( while sleep 30; do pack; done ) & PACKER=$!
+trap 'kill $PACKER 2>/dev/null' EXIT
 stage() { local limit=$1; shift; echo "== $(date +%T) $*" | tee -a "$OUT/log.txt"
   timeout "$limit" "$@" 2>&1 | grep -v -e warp -e 'it/s]' -e 's/it]' | tee -a "$OUT/log.txt"; pack; }
 has() { [[ " $STAGES " == *" $1 "* ]]; }
@@ -28,7 +32,8 @@ if has build; then
   rm -rf /tmp/sim_data; BUNDLE=/tmp/sim_bundle
 fi
 TABLES="python3 experiments/steering_tables.py --checkpoints $BUNDLE --results $R --batch ${TABLE_BATCH:-256}"
-has probe && stage ${T_PROBE:-90} python3 experiments/imagination_quality.py --checkpoints $BUNDLE \
+# T_PROBE: on an H200 (2026-12-19) the first 64-state batch (two compiles) had not finished after 95 s
+has probe && stage ${T_PROBE:-200} python3 experiments/imagination_quality.py --checkpoints $BUNDLE \
   --states ${PROBE_STATES:-256} --results $R
 has fit && stage ${T_FIT:-60} python3 experiments/policy_fit.py --checkpoints $BUNDLE --results $R
 has policy && stage ${T_POLICY:-120} python3 experiments/policy_quality.py --checkpoints $BUNDLE \
