@@ -11,7 +11,8 @@ Writes (results.md shape; method names are the CLI's):
                                       named object (the paper's), success reported beside it
   results/proposal_count.json         success vs K in --ks on one held-out object
 Every method of a table runs from the same initial scenes (paired rngs). Methods that differ only
-in traced flags share one compiled program; the oracles (true-simulator rollouts) need another.
+in traced flags share one compiled program; the oracles (true-simulator rollouts) need another, and
+"policy" / "random" (which ignore the scores) a third without the world model (OOD_RUN_ORDER).
 """
 
 from __future__ import annotations
@@ -23,9 +24,14 @@ import tyro
 
 LEARNED = ("policy", "policy+steer", "random", "primitives+steer", "full")
 ORACLES = ("oracle_world", "oracle_all")
-# Run order of Table 2 when a GPU call may be cut: the headline pair (base vs full) first, then the
+# Each group of methods runs as one compiled program with one scorer. "policy" and "random" ignore
+# the scores, so they run without the world model, decoder and value ("none": about a quarter of a
+# scored step; the steering rng does not depend on the scorer, so their episodes are the same).
+# Table 2's order when a GPU call may be cut: the headline pair (base vs full) first, then the
 # oracles that attribute its failures, then the ablations. Rows are written in the paper's order.
-OOD_RUN_ORDER = (("policy", "full"), ORACLES, ("policy+steer", "primitives+steer", "random"))
+OOD_RUN_ORDER = ((("policy",), "none"), (("full",), "world_model"), (ORACLES, "oracle"),
+                 (("policy+steer", "primitives+steer"), "world_model"), (("random",), "none"))
+INSTRUCTION_RUN_ORDER = ((("policy",), "none"), (("full",), "world_model"), (ORACLES, "oracle"))
 
 
 @dataclasses.dataclass(frozen=True)
@@ -98,6 +104,29 @@ def run_table(env, system, params, cfg, tokenizer, methods, episodes_per_object,
     return rows, wall
 
 
+def run_groups(env, system, params, cfg, tokenizer, groups, episodes_per_object, oracle_trials, batch, seed, walls,
+               write):
+    """``run_table`` for each (methods, scorer) of ``groups`` in turn, from the same scenes (the
+    oracle group on the first ``oracle_trials`` per object; skipped at 0); ``write(rows_so_far)``
+    after every method; ``walls["learned"|"oracles"]`` accumulate wall seconds. Returns the rows."""
+    import chex
+
+    rows = []
+    for methods, scorer in groups:
+        chex.clear_trace_counter()  # steer's trace guard: each group (and table) is a new program on purpose
+        oracle = scorer == "oracle"
+        if oracle and not oracle_trials:
+            continue
+        eps = {o: i[:oracle_trials] for o, i in episodes_per_object.items()} if oracle else episodes_per_object
+        done = list(rows)
+        new_rows, wall = run_table(env, system, params, cfg, tokenizer, methods, eps, scorer, batch, seed,
+                                   on_rows=lambda r, done=done: write(done + r))
+        key = "oracles" if oracle else "learned"
+        walls[key] = walls.get(key, 0.0) + wall
+        rows += new_rows
+    return rows
+
+
 def paper_order(rows):
     """``rows`` sorted by method in the tables' order (LEARNED, then ORACLES), stable within one."""
     order = {m: i for i, m in enumerate(LEARNED + ORACLES)}
@@ -148,18 +177,8 @@ def main(args: Args) -> None:
             write_results("ood_objects", rows + avg, summary, meta("ood_objects", t0), args.results, columns=cols)
             return summary
 
-        rows = []
-        for methods in OOD_RUN_ORDER:
-            oracle = methods == ORACLES
-            if oracle and not o_trials:
-                continue
-            done = list(rows)
-            new_rows, wall = run_table(env, system, params, cfg, tok, methods,
-                                       {o: i[:o_trials] for o, i in eps.items()} if oracle else eps,
-                                       "oracle" if oracle else "world_model", args.batch, args.seed,
-                                       on_rows=lambda r, done=done: write_ood(done + r))
-            walls["oracles" if oracle else "learned"] = walls.get("oracles" if oracle else "learned", 0.0) + wall
-            rows += new_rows
+        rows = run_groups(env, system, params, cfg, tok, OOD_RUN_ORDER, eps, o_trials, args.batch, args.seed,
+                          walls, write_ood)
         print(write_ood(rows), flush=True)
 
     if "instruction_following" in args.tables:
@@ -184,13 +203,8 @@ def main(args: Args) -> None:
                           notes="`average` rows pool contacts (the paper's metric) over the four scenes.")
             return summary
 
-        rows, walls["learned"] = run_table(env, system, params, cfg, tok, ("policy", "full"), eps, "world_model",
-                                           args.batch, args.seed + 1, on_rows=write_instr)
-        if o_trials:
-            orows, walls["oracles"] = run_table(env, system, params, cfg, tok, ORACLES,
-                                                {o: i[:o_trials] for o, i in eps.items()}, "oracle", args.batch,
-                                                args.seed + 1, on_rows=lambda r: write_instr(rows + r))
-            rows += orows
+        rows = run_groups(env, system, params, cfg, tok, INSTRUCTION_RUN_ORDER, eps, o_trials, args.batch,
+                          args.seed + 1, walls, write_instr)
         print(write_instr(rows), flush=True)
 
     if "proposal_count" in args.tables:
@@ -200,6 +214,9 @@ def main(args: Args) -> None:
         from dreamsteer_jax.eval.closed_loop import run_episodes
         from dreamsteer_jax.steer.pipeline import method
 
+        import chex
+
+        chex.clear_trace_counter()
         kmax = max(args.ks)
         rows = []
         idx = eps[args.k_object]

@@ -142,12 +142,19 @@ def test_method_flags(system_and_params, full_step, name):
         assert valid[int(out.chosen)]
 
 
-def test_scorer_none_compiles_without_world_model(system_and_params):
+def test_scorer_none_compiles_without_world_model(system_and_params, full_step):
+    """Methods that ignore the scores (policy, random) make the same choice from the same rng
+    without the world model (steering_tables runs them that way, paired with the scored rows)."""
     system, params = system_and_params
     cfg, meth = method_config("random")
     assert cfg.scorer == "none"
-    out = jax.jit(make_steer(system, cfg))(params, _obs(), _tokens(), jax.random.key(2), jnp.int32(5), meth)
-    assert np.asarray(out.candidates.valid)[int(out.chosen)]
+    none_step = jax.jit(make_steer(system, dataclasses.replace(cfg, return_imagined=True)))
+    for name in ("random", "policy"):
+        args = (params, _obs(), _tokens(), jax.random.key(2), jnp.int32(5), method(name)[1])
+        out, scored = none_step(*args), full_step[1](*args)
+        assert np.asarray(out.candidates.valid)[int(out.chosen)]
+        assert int(out.chosen) == int(scored.chosen)
+        np.testing.assert_array_equal(out.chosen_actions, scored.chosen_actions)
 
 
 def test_config_errors():
