@@ -45,7 +45,6 @@ class Args:
 
 
 def main(args: Args) -> None:
-    import chex
     import jax
     import jax.numpy as jnp
 
@@ -90,7 +89,6 @@ def main(args: Args) -> None:
     rows = []
     for name, n, dtype, fn, shapes in stages:
         t0 = time.perf_counter()
-        chex.clear_trace_counter()  # steer's trace guard counts every (envs, dtype) compiled here on purpose
         mem = jax.jit(fn).lower(*shapes).compile().memory_analysis()
         row = {"variant": name, "world_model_dtype": dtype or "-", "envs": n, "candidates": c,
                "temp_mib": mem.temp_size_in_bytes / 2**20, "output_mib": mem.output_size_in_bytes / 2**20,

@@ -12,6 +12,7 @@ values and are skipped for tracers (inside jit, the callee's documented sanitisi
 
 from __future__ import annotations
 
+import functools
 from collections.abc import Sequence
 from typing import Any
 
@@ -24,6 +25,31 @@ DTYPE_KINDS = {"float": jnp.floating, "int": jnp.integer, "bool": jnp.bool_, "nu
 
 def is_traced(x: Any) -> bool:
     return isinstance(x, jax.core.Tracer)
+
+
+def max_traces(n: int):
+    """Decorator: the function raises AssertionError once it has been traced (called with traced
+    arguments) more than ``n`` times, i.e. it is recompiling. Unlike ``chex.assert_max_traces``,
+    whose counter is keyed by the function's source text and so shared by every closure one factory
+    returns, the count belongs to the decorated function object: each program that a script builds
+    on purpose from its own factory call (another config, another table) has its own budget."""
+
+    def wrap(fn):
+        count = 0
+
+        @functools.wraps(fn)
+        def guarded(*args, **kwargs):
+            nonlocal count
+            if any(is_traced(x) for x in jax.tree.leaves((args, kwargs))):
+                count += 1
+                if count > n:
+                    raise AssertionError(f"{fn.__qualname__}: traced {count} times, expected at most {n} "
+                                         "(something recompiles it: a new shape or static value per call?)")
+            return fn(*args, **kwargs)
+
+        return guarded
+
+    return wrap
 
 
 def _shape_str(shape: Sequence[int | None]) -> str:

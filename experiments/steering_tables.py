@@ -25,8 +25,9 @@ import tyro
 LEARNED = ("policy", "policy+steer", "random", "primitives+steer", "full")
 ORACLES = ("oracle_world", "oracle_all")
 # Each group of methods runs as one compiled program with one scorer. "policy" and "random" ignore
-# the scores, so they run without the world model, decoder and value ("none": about a quarter of a
-# scored step; the steering rng does not depend on the scorer, so their episodes are the same).
+# the scores, so they run without the world model, decoder and value (scorer "none"; by the stage
+# times in results/latency.md, policy sampling is about a quarter of a scored step). The steering
+# rng does not depend on the scorer, so their episodes are the same.
 # Table 2's order when a GPU call may be cut: the headline pair (base vs full) first, then the
 # oracles that attribute its failures, then the ablations. Rows are written in the paper's order.
 OOD_RUN_ORDER = ((("policy",), "none"), (("full",), "world_model"), (ORACLES, "oracle"),
@@ -109,11 +110,8 @@ def run_groups(env, system, params, cfg, tokenizer, groups, episodes_per_object,
     """``run_table`` for each (methods, scorer) of ``groups`` in turn, from the same scenes (the
     oracle group on the first ``oracle_trials`` per object; skipped at 0); ``write(rows_so_far)``
     after every method; ``walls["learned"|"oracles"]`` accumulate wall seconds. Returns the rows."""
-    import chex
-
     rows = []
     for methods, scorer in groups:
-        chex.clear_trace_counter()  # steer's trace guard: each group (and table) is a new program on purpose
         oracle = scorer == "oracle"
         if oracle and not oracle_trials:
             continue
@@ -214,9 +212,6 @@ def main(args: Args) -> None:
         from dreamsteer_jax.eval.closed_loop import run_episodes
         from dreamsteer_jax.steer.pipeline import method
 
-        import chex
-
-        chex.clear_trace_counter()
         kmax = max(args.ks)
         rows = []
         idx = eps[args.k_object]

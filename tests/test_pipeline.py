@@ -80,6 +80,27 @@ def test_traces_once_per_shape(system_and_params, full_step):
     assert steer._cache_size() == 1
 
 
+def test_trace_guard_counts_per_function_object():
+    """checks.max_traces (steer's recompile guard) raises past n traces of ONE function object;
+    another object from the same factory (another config's steer) has its own budget."""
+    from dreamsteer_jax.checks import max_traces
+
+    def factory():
+        @max_traces(n=2)
+        def f(x):
+            return x * 2
+
+        return f
+
+    f, g = factory(), factory()
+    f(jnp.ones(1))  # eager: not a trace
+    jax.jit(f)(jnp.ones(1))
+    jax.jit(f)(jnp.ones(2))
+    jax.jit(g)(jnp.ones(3))  # a third shape, but g's first trace
+    with pytest.raises(AssertionError, match="traced 3 times, expected at most 2"):
+        jax.jit(f)(jnp.ones(3))
+
+
 def test_vmap_over_envs_matches_single(system_and_params, full_step):
     _, params = system_and_params
     _, steer = full_step

@@ -31,6 +31,7 @@ import jax
 import jax.numpy as jnp
 from jaxtyping import Array, Bool, Float, Int, UInt8
 
+from dreamsteer_jax.checks import max_traces
 from dreamsteer_jax.models import world_model as wm_lib
 from dreamsteer_jax.sim.scene import FINGER_OPEN
 from dreamsteer_jax.steer.candidates import build_candidates, gripper_command_of
@@ -257,7 +258,7 @@ def score_candidates(system: SteerSystem, cfg: SteerConfig, params: SteerParams,
 def make_steer(system: SteerSystem, cfg: SteerConfig):
     """The single-environment steering step; see the module docstring."""
 
-    @chex.assert_max_traces(n=4)
+    @max_traces(n=4)  # per instance: the scripts build one steer per config / table
     def steer(params: SteerParams, obs: Observation, tokens: Int[Array, "L"], rng: jax.Array,
               num_samples: Int[Array, ""], meth: Method, env_state=None) -> StepOut:
         rng_policy, rng_select = jax.random.split(rng)

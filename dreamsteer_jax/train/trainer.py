@@ -438,7 +438,7 @@ def fit(
             if step == start:
                 _check_batch(raw, step)
             batch = shd.shard_batch(raw, mesh)
-            timing = t_timed is not None and end == cfg.steps
+            timing = t_timed is not None and step < start + 1 + rate_steps  # inside the rate window
             first_call = name not in compiled
             if timing and first_call:
                 jax.block_until_ready(state)

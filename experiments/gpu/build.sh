@@ -17,7 +17,7 @@ set -o pipefail
 R=/tmp/results; mkdir -p $R
 STAGES=${STAGES:-"build probe fit policy ood instruction proposal latency bench"}
 BUNDLE=${BUNDLE:-/tmp/sim_bundle}
-pack() { tar -C /tmp -cf "$OUT/results.tar.tmp" results && mv "$OUT/results.tar.tmp" "$OUT/results.tar"; }
+pack() { local t="$OUT/results.tar.$BASHPID"; tar -C /tmp -cf "$t" results && mv "$t" "$OUT/results.tar"; }
 # also every 30 s: a call cut by the device's own time limit (not a stage's) still returns the rows
 # written so far (the table scripts rewrite their files after every method)
 ( while sleep 30; do pack; done ) & PACKER=$!
