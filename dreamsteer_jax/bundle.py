@@ -200,6 +200,20 @@ def load_bundle(path: str | os.PathLike | None, preset: str, overrides: tuple[st
     return cfg, system, params
 
 
+def fingerprint(path: str | os.PathLike | None, preset: str) -> str:
+    """Short sha256 over every file of a bundle folder (default: the shipped one of ``preset``),
+    relative paths and contents: names the exact weights a results file was measured with, wherever
+    the folder was copied to."""
+    import hashlib
+
+    root = Path(path) if path is not None else bundled_path(preset)
+    digest = hashlib.sha256()
+    for f in sorted(q for q in root.rglob("*") if q.is_file()):
+        digest.update(f.relative_to(root).as_posix().encode() + b"\0")
+        digest.update(f.read_bytes())
+    return digest.hexdigest()[:16]
+
+
 def has_bundle(path: str | os.PathLike | None, preset: str) -> bool:
     path = Path(path) if path is not None else bundled_path(preset)
     return (path / "bundle.json").exists() and all((path / c).is_dir() for c in COMPONENTS)

@@ -13,12 +13,19 @@ Writes (results.md shape; method names are the CLI's):
 Every method of a table runs from the same initial scenes (paired rngs). Methods that differ only
 in traced flags share one compiled program; the oracles (true-simulator rollouts) need another, and
 "policy" / "random" (which ignore the scores) a third without the world model (OOD_RUN_ORDER).
+
+A run cut short (e.g. by a GPU call's time limit) keeps the methods it finished; ``--resume``
+continues it: the methods (or K) whose rows the table file in ``--results`` already holds are not
+rerun, provided that file was measured with the same weights (``bundle.fingerprint``) and trial
+counts; ``meta.parts`` then records where and when each earlier part ran.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import json
 import time
+from pathlib import Path
 
 import tyro
 
@@ -33,6 +40,11 @@ ORACLES = ("oracle_world", "oracle_all")
 OOD_RUN_ORDER = ((("policy",), "none"), (("full",), "world_model"), (ORACLES, "oracle"),
                  (("policy+steer", "primitives+steer"), "world_model"), (("random",), "none"))
 INSTRUCTION_RUN_ORDER = ((("policy",), "none"), (("full",), "world_model"), (ORACLES, "oracle"))
+# Args fields a resumed table must share with the part it continues. batch and tables may differ:
+# episodes are keyed by their index, not by the batch they ran in.
+RESUME_FIELDS = {"ood_objects": ("preset", "trials", "oracle_trials", "seed"),
+                 "instruction_following": ("preset", "trials", "oracle_trials", "seed"),
+                 "proposal_count": ("preset", "k_object", "k_trials", "seed")}
 
 
 @dataclasses.dataclass(frozen=True)
@@ -48,6 +60,7 @@ class Args:
     batch: int = 512
     seed: int = 0
     results: str = "results"
+    resume: bool = False  # continue the cut tables in --results instead of starting them again
 
 
 def pick_episodes(env, seed: int, per_object: int, objects: list[str]):
@@ -106,14 +119,16 @@ def run_table(env, system, params, cfg, tokenizer, methods, episodes_per_object,
 
 
 def run_groups(env, system, params, cfg, tokenizer, groups, episodes_per_object, oracle_trials, batch, seed, walls,
-               write):
+               write, prior_rows=()):
     """``run_table`` for each (methods, scorer) of ``groups`` in turn, from the same scenes (the
-    oracle group on the first ``oracle_trials`` per object; skipped at 0); ``write(rows_so_far)``
-    after every method; ``walls["learned"|"oracles"]`` accumulate wall seconds. Returns the rows."""
-    rows = []
+    oracle group on the first ``oracle_trials`` per object; skipped at 0), leaving out the methods
+    that ``prior_rows`` (an earlier part, ``--resume``) already holds; ``write(rows_so_far)`` after
+    every method; ``walls["learned"|"oracles"]`` accumulate wall seconds. Returns the rows."""
+    rows = list(prior_rows)
     for methods, scorer in groups:
         oracle = scorer == "oracle"
-        if oracle and not oracle_trials:
+        methods = tuple(m for m in methods if m not in {r["method"] for r in rows})
+        if not methods or (oracle and not oracle_trials):
             continue
         eps = {o: i[:oracle_trials] for o, i in episodes_per_object.items()} if oracle else episodes_per_object
         done = list(rows)
@@ -123,6 +138,31 @@ def run_groups(env, system, params, cfg, tokenizer, groups, episodes_per_object,
         walls[key] = walls.get(key, 0.0) + wall
         rows += new_rows
     return rows
+
+
+def earlier_part(args: Args, name: str, bundle_id: str, key: str = "method"):
+    """What ``--resume`` continues from: (rows, parts, summary) of table ``name`` in ``--results``,
+    i.e. its measured rows (not the pooled "average" ones), the provenance of each earlier part
+    (commit, device, date, wall, and the ``key`` values it measured) and its summary; ``([], [], {})``
+    without ``--resume`` or a file. Refuses a file measured with other weights or another
+    ``RESUME_FIELDS`` value, naming the field and both values."""
+    path = Path(args.results) / f"{name}.json"
+    if not (args.resume and path.exists()):
+        return [], [], {}
+    payload = json.loads(path.read_text())
+    meta = payload["meta"]
+    then = {"bundle": meta.get("bundle"), **meta.get("config", {})}
+    now = {"bundle": bundle_id, **dataclasses.asdict(args)}
+    for field in ("bundle",) + RESUME_FIELDS[name]:
+        if then.get(field) != now[field]:
+            raise ValueError(f"--resume: {path} was measured with {field}={then.get(field)!r}, this run has "
+                             f"{field}={now[field]!r}; run without --resume or into another --results")
+    rows = [r for r in payload["rows"] if r.get("object") != "average"]
+    parts = list(meta.get("parts", []))
+    earlier = {v for p in parts for v in p["measured"]}
+    parts.append({**{k: meta.get(k) for k in ("commit", "dirty", "device", "date", "wall_s")},
+                  "measured": sorted({r[key] for r in rows} - earlier)})
+    return rows, parts, payload["summary"]
 
 
 def paper_order(rows):
@@ -143,27 +183,31 @@ def average_rows(rows, key="successes"):
 
 
 def main(args: Args) -> None:
-    from dreamsteer_jax.bundle import load_bundle
+    from dreamsteer_jax.bundle import fingerprint, load_bundle
     from dreamsteer_jax.eval.metrics import rate_row
     from dreamsteer_jax.eval.report import run_meta, write_results
     from dreamsteer_jax.models import text as text_lib
     from dreamsteer_jax.sim.env import make_env
 
     cfg, system, params = load_bundle(args.checkpoints, args.preset)
+    bundle_id = fingerprint(args.checkpoints, args.preset)
     tok = text_lib.Tokenizer.from_config(cfg.policy.text)
     o_trials = args.trials if args.oracle_trials is None else args.oracle_trials
     cols = ["method", "object", "trials", "successes", "rate", "ci95", "contact_rate", "mean_final_progress",
             "policy_choice_rate"]
 
-    def meta(name, t0):
-        return run_meta(name, args.preset, args.seed, time.time() - t0, config=dataclasses.asdict(args))
+    def meta(name, t0, parts):
+        return run_meta(name, args.preset, args.seed, time.time() - t0, config=dataclasses.asdict(args),
+                        bundle=bundle_id, **({"parts": parts} if parts else {}))
 
     if "ood_objects" in args.tables:
         t0 = time.time()
         env = make_env("heldout_ood", cfg.env)
         objs = [o for o in ("phone", "mustard", "whiteboard_eraser", "blue_tape") if o in env.object_names]
         eps = pick_episodes(env, args.seed, args.trials, objs)
-        walls = {}
+        prior, parts, prior_summary = earlier_part(args, "ood_objects", bundle_id)
+        walls = {"learned": prior_summary.get("wall_learned_s", 0.0),
+                 "oracles": prior_summary.get("wall_oracles_s", 0.0)}
 
         def write_ood(rows):
             rows = paper_order(rows)
@@ -172,11 +216,12 @@ def main(args: Args) -> None:
             summary.update(wall_learned_s=walls.get("learned", 0.0), wall_oracles_s=walls.get("oracles", 0.0),
                            paper={"policy": 0.2375, "policy+steer": 0.425, "random": 0.0, "primitives+steer": 0.0,
                                   "full": 0.6625})
-            write_results("ood_objects", rows + avg, summary, meta("ood_objects", t0), args.results, columns=cols)
+            write_results("ood_objects", rows + avg, summary, meta("ood_objects", t0, parts), args.results,
+                          columns=cols)
             return summary
 
         rows = run_groups(env, system, params, cfg, tok, OOD_RUN_ORDER, eps, o_trials, args.batch, args.seed,
-                          walls, write_ood)
+                          walls, write_ood, prior)
         print(write_ood(rows), flush=True)
 
     if "instruction_following" in args.tables:
@@ -184,7 +229,8 @@ def main(args: Args) -> None:
         env = make_env("instruction_following", cfg.env)
         targets = [o for o in ("sponge", "banana", "pencil_case", "apple") if o in env.object_names]
         eps = pick_episodes(env, args.seed + 1, args.trials, targets)
-        walls = {}
+        prior, parts, prior_summary = earlier_part(args, "instruction_following", bundle_id)
+        walls = {"learned": prior_summary.get("wall_s", 0.0)}
 
         def write_instr(rows):
             rows = [dict(r) for r in rows]
@@ -194,7 +240,7 @@ def main(args: Args) -> None:
             avg = average_rows(rows, key="contacts")
             summary = {r["method"]: {"contact_rate": r["rate"], "ci95": r["ci95"]} for r in avg}
             summary.update(wall_s=sum(walls.values()), paper={"policy": 0.3875, "full": 0.5625})
-            write_results("instruction_following", rows + avg, summary, meta("instruction_following", t0),
+            write_results("instruction_following", rows + avg, summary, meta("instruction_following", t0, parts),
                           args.results,
                           columns=["method", "object", "trials", "contacts", "contact_rate", "contact_ci95",
                                    "successes", "rate", "ci95", "mean_final_progress"],
@@ -202,7 +248,7 @@ def main(args: Args) -> None:
             return summary
 
         rows = run_groups(env, system, params, cfg, tok, INSTRUCTION_RUN_ORDER, eps, o_trials, args.batch,
-                          args.seed + 1, walls, write_instr)
+                          args.seed + 1, walls, write_instr, prior)
         print(write_instr(rows), flush=True)
 
     if "proposal_count" in args.tables:
@@ -213,16 +259,19 @@ def main(args: Args) -> None:
         from dreamsteer_jax.steer.pipeline import method
 
         kmax = max(args.ks)
-        rows = []
+        rows, parts, _ = earlier_part(args, "proposal_count", bundle_id, key="k")
         idx = eps[args.k_object]
         steer_cfg = dataclasses.replace(cfg.steer, max_samples=kmax)
-        for k in args.ks:  # one compile (max_samples = kmax); the live K is traced
+        todo = [k for k in args.ks if k not in {r["k"] for r in rows}]
+        for k in todo:  # one compile (max_samples = kmax); the live K is traced
             res = run_episodes(env, system, params, steer_cfg, cfg.execute_steps, tok, method("full")[1], len(idx),
                                seed=args.seed + 2, num_samples=k, batch=args.batch, rng_index=idx)
             rows.append({"method": "full", "object": args.k_object, "k": k, **rate_row(int(res.success.sum()), len(idx))})
             print(rows[-1], flush=True)
-            write_results("proposal_count", rows, {str(r["k"]): r["rate"] for r in rows}, meta("proposal_count", t0),
-                          args.results, columns=["method", "object", "k", "trials", "successes", "rate", "ci95"])
+            rows.sort(key=lambda r: r["k"])
+            write_results("proposal_count", rows, {str(r["k"]): r["rate"] for r in rows},
+                          meta("proposal_count", t0, parts), args.results,
+                          columns=["method", "object", "k", "trials", "successes", "rate", "ci95"])
 
 
 if __name__ == "__main__":

@@ -5,6 +5,7 @@
 #
 #   STAGES="build probe" T_BUILD=440 bash experiments/gpu/build.sh            # carry .whl
 #   STAGES="policy ood" BUNDLE=runs/sim_bundle bash experiments/gpu/build.sh  # carry .whl runs/sim_bundle
+#   STAGES="ood" BUNDLE=runs/sim_bundle PRIOR=runs/prior bash experiments/gpu/build.sh  # continue cut tables
 #
 # Without "build", BUNDLE names a bundle folder carried to the machine. Everything lands in $OUT:
 # results.tar (the results/ files), log.txt, and for "build" the bundle as sim_bundle.tar.part-*
@@ -31,7 +32,10 @@ if has build; then
   [ -f /tmp/sim_bundle/bundle.json ] && tar -C /tmp -cf - sim_bundle | split -b 15M - "$OUT/sim_bundle.tar.part-"
   rm -rf /tmp/sim_data; BUNDLE=/tmp/sim_bundle
 fi
-TABLES="python3 experiments/steering_tables.py --checkpoints $BUNDLE --results $R --batch ${TABLE_BATCH:-256}"
+# PRIOR: a carried folder of table files from an earlier, cut call with the same bundle; the tables
+# then --resume from them (only the methods / K they lack are run)
+[ -n "${PRIOR:-}" ] && cp "$PRIOR"/*.json $R/
+TABLES="python3 experiments/steering_tables.py --checkpoints $BUNDLE --results $R --batch ${TABLE_BATCH:-256} ${PRIOR:+--resume}"
 # T_PROBE: on an H200 (2026-12-19) the first 64-state batch (two compiles) had not finished after 95 s
 has probe && stage ${T_PROBE:-200} python3 experiments/imagination_quality.py --checkpoints $BUNDLE \
   --states ${PROBE_STATES:-256} --results $R

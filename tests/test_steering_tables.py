@@ -1,0 +1,77 @@
+"""experiments/steering_tables.py --resume: a cut table continues where it stopped, only from a
+file measured with the same weights and trial counts; bundle.fingerprint names those weights."""
+
+import dataclasses
+import shutil
+
+import pytest
+
+from dreamsteer_jax import bundle
+from dreamsteer_jax.eval import report
+from test_benchmarks import load_script
+
+st = load_script("experiments/steering_tables.py")
+
+
+def _row(method, obj="phone", successes=1):
+    return {"method": method, "object": obj, "trials": 4, "successes": successes, "rate": successes / 4,
+            "ci95": [0.0, 1.0], "contacts": 2}
+
+
+def _write_part(args, tmp_path, bundle_id, methods, parts=None):
+    rows = [_row(m) for m in methods] + [{"method": m, "object": "average", "trials": 4} for m in methods]
+    meta = report.run_meta("ood_objects", args.preset, args.seed, 12.0, config=dataclasses.asdict(args),
+                           bundle=bundle_id, **({"parts": parts} if parts else {}))
+    report.write_results("ood_objects", rows, {"wall_learned_s": 12.0}, meta, tmp_path)
+
+
+def test_earlier_part_returns_the_measured_rows_and_where_they_ran(tmp_path):
+    args = st.Args(results=str(tmp_path), trials=4, resume=True)
+    _write_part(args, tmp_path, "b0", ["policy", "full"])
+    rows, parts, summary = st.earlier_part(args, "ood_objects", "b0")
+    assert [r["method"] for r in rows] == ["policy", "full"]  # the pooled "average" rows are recomputed
+    assert parts[-1]["measured"] == ["full", "policy"] and parts[-1]["commit"] == report.source_version()[0]
+    assert summary["wall_learned_s"] == 12.0
+    # a part resumed again records only what each part measured
+    _write_part(args, tmp_path, "b0", ["policy", "full", "random"], parts=parts)
+    _, parts2, _ = st.earlier_part(args, "ood_objects", "b0")
+    assert [p["measured"] for p in parts2] == [["full", "policy"], ["random"]]
+    # without --resume nothing carries over
+    assert st.earlier_part(dataclasses.replace(args, resume=False), "ood_objects", "b0") == ([], [], {})
+
+
+@pytest.mark.parametrize("change, field", [({"trials": 5}, "trials"), ({"seed": 1}, "seed"), ({}, "bundle")])
+def test_resume_refuses_a_file_from_other_weights_or_trial_counts(tmp_path, change, field):
+    args = st.Args(results=str(tmp_path), trials=4, resume=True)
+    _write_part(args, tmp_path, "b0", ["policy"])
+    with pytest.raises(ValueError, match=f"measured with {field}="):
+        st.earlier_part(dataclasses.replace(args, **change), "ood_objects", "b1" if field == "bundle" else "b0")
+
+
+def test_run_groups_skips_the_methods_an_earlier_part_measured(monkeypatch):
+    ran = []
+
+    def fake_run_table(env, system, params, cfg, tok, methods, eps, scorer, batch, seed, on_rows=None):
+        ran.append((methods, scorer, len(eps["phone"])))
+        return [_row(m) for m in methods], 1.0
+
+    monkeypatch.setattr(st, "run_table", fake_run_table)
+    written, walls = [], {}
+    rows = st.run_groups(None, None, None, None, None, st.OOD_RUN_ORDER, {"phone": list(range(4))}, 2, 4, 0, walls,
+                         written.append, prior_rows=[_row("policy"), _row("policy+steer")])
+    assert ran == [(("full",), "world_model", 4), (st.ORACLES, "oracle", 2), (("primitives+steer",), "world_model", 4),
+                   (("random",), "none", 4)]
+    assert [r["method"] for r in rows] == ["policy", "policy+steer", "full", *st.ORACLES, "primitives+steer",
+                                           "random"]
+    assert walls == {"learned": 3.0, "oracles": 1.0}
+
+
+def test_fingerprint_follows_the_files_not_the_folder(tmp_path):
+    src = tmp_path / "a"
+    (src / "policy").mkdir(parents=True)
+    (src / "bundle.json").write_text("{}")
+    (src / "policy" / "w.bin").write_bytes(b"\x00\x01")
+    shutil.copytree(src, tmp_path / "b")
+    assert bundle.fingerprint(src, "tiny") == bundle.fingerprint(tmp_path / "b", "tiny")
+    (tmp_path / "b" / "policy" / "w.bin").write_bytes(b"\x00\x02")
+    assert bundle.fingerprint(src, "tiny") != bundle.fingerprint(tmp_path / "b", "tiny")
