@@ -60,14 +60,13 @@ def fake_batch(cfg, batch: int, window: int, seed: int) -> dict:
 def main(args: Args) -> None:
     import jax
     import jax.numpy as jnp
-    import optax
     from flax import nnx
 
     from dreamsteer_jax.configs import get_config
     from dreamsteer_jax.eval.report import run_meta, write_results
     from dreamsteer_jax.models import world_model as wm
     from dreamsteer_jax.train import wm_losses as L
-    from dreamsteer_jax.train.trainer import TrainConfig, make_optimizer
+    from dreamsteer_jax.train.trainer import TrainConfig, apply_optimizer, make_optimizer
 
     t_start = time.time()
     full = get_config(args.preset)
@@ -77,8 +76,9 @@ def main(args: Args) -> None:
     model = wm.WorldModel(cfg, rngs=nnx.Rngs(args.seed))
     graphdef, params, rest = nnx.split(model, nnx.Param, ...)
     del model
-    tx = make_optimizer(TrainConfig(steps=max(args.warmup + args.steps, 1), lr=1e-4, weight_decay=1e-2,
-                                    warmup_steps=min(10, args.warmup + args.steps), grad_clip=1.0, bf16=args.bf16))
+    train_cfg = TrainConfig(steps=max(args.warmup + args.steps, 1), lr=1e-4, weight_decay=1e-2,
+                            warmup_steps=min(10, args.warmup + args.steps), grad_clip=1.0, bf16=args.bf16)
+    tx = make_optimizer(train_cfg)
     opt_state = tx.init(params)
     dt = jnp.bfloat16 if args.bf16 else jnp.float32
     cast = lambda tree: jax.tree.map(  # noqa: E731
@@ -92,8 +92,8 @@ def main(args: Args) -> None:
 
     def update(p, o, batch):
         loss, grads = jax.value_and_grad(loss_fn)(p, batch)
-        updates, o = tx.update(grads, o, p)
-        return optax.apply_updates(p, updates), o, loss
+        p, o, _ = apply_optimizer(tx, train_cfg, grads, o, p, train_cfg.warmup_steps, train_cfg.steps)
+        return p, o, loss
 
     update = jax.jit(update, donate_argnums=(0, 1))
     batch = jax.device_put(fake_batch(cfg, args.batch, window, args.seed))

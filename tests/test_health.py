@@ -163,7 +163,8 @@ def test_nonfinite_skip_keeps_the_previous_state_exactly():
     model = Lin(nnx.Rngs(0))
     graphdef, params, rest = nnx.split(model, nnx.Param, ...)
     tx = trainer.make_optimizer(cfg)
-    update = jax.jit(trainer._make_update(graphdef, mse, tx, trainer.make_lr_schedule(cfg), False, 0, "skip"))
+    step = jax.jit(trainer._make_update(graphdef, mse, tx, cfg, 0))
+    update = lambda state, health, batch, rng: step(state, health, batch, rng, cfg.steps)  # noqa: E731
     state = trainer.TrainState(step=jnp.zeros((), jnp.int32), params=params, opt_state=tx.init(params), rest=rest)
     health = trainer.init_health(1)
     state, health, m = update(state, health, batch_with()(0), jax.random.key(0))

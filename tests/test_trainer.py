@@ -63,6 +63,23 @@ def test_lr_schedule_warmup_and_cosine():
     assert all(a >= b for a, b in zip(vals, vals[1:]))
 
 
+@pytest.mark.parametrize("warmup, total", [(3, 30), (0, 10), (50, 20), (1, 1)])
+def test_lr_at_is_optaxs_warmup_cosine_and_takes_a_traced_end(warmup, total):
+    """lr_at matches optax.warmup_cosine_decay_schedule, also when the end is traced (one compile
+    serves every schedule length)."""
+    import optax
+
+    from dreamsteer_jax.train.trainer import END_LR_FRACTION, lr_at
+
+    cfg = TrainConfig(steps=total, lr=0.3, warmup_steps=warmup)
+    w = min(warmup, total - 1)
+    ref = optax.warmup_cosine_decay_schedule(0.0, cfg.lr, w, max(total, w + 1), cfg.lr * END_LR_FRACTION)
+    traced = jax.jit(lambda step, end: lr_at(cfg, step, end))
+    for step in range(0, total + 3):
+        assert float(traced(step, total)) == pytest.approx(float(ref(step)), rel=1e-5, abs=1e-7)
+    assert traced._cache_size() == 1
+
+
 def test_optimizer_clips_global_norm():
     cfg = TrainConfig(steps=10, lr=1.0, warmup_steps=0, weight_decay=0.0, grad_clip=0.5)
     tx = make_optimizer(cfg)
@@ -343,3 +360,25 @@ def test_time_limit_rate_leaves_out_a_new_objectives_compile():
     _, history = fit(Tiny(nnx.Rngs(0)), {"mse": mse, "slow": slow_to_trace}, lambda s: "mse" if s < 4 else "slow",
                      get_batch, cfg, None, progress=False)
     assert history[-1]["step"] == cfg.steps
+
+
+def test_fitting_the_schedule_does_not_recompile():
+    """Ending the schedule early (time limit) changes a traced input of the update, not the
+    compiled program: each objective traces once, and the lr still anneals to the new end."""
+    import time as time_lib
+
+    traces = {"n": 0}
+
+    def counted(model, batch, rng):
+        traces["n"] += 1
+        return mse(model, batch, rng)
+
+    def slow_batch(step):
+        time_lib.sleep(0.04)
+        return get_batch(step)
+
+    cfg = TrainConfig(steps=300, batch_size=8, lr=1e-2, warmup_steps=5, log_every=1, ckpt_every=1000,
+                      time_limit_s=4.0)
+    _, history = fit(Tiny(nnx.Rngs(0)), {"mse": counted}, lambda s: "mse", slow_batch, cfg, None, progress=False)
+    assert history[-1]["step"] < cfg.steps and history[-1]["lr"] < 0.4 * cfg.lr
+    assert traces["n"] == 1

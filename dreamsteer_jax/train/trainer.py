@@ -81,7 +81,8 @@ class TrainConfig:
     time_limit_s: float | None = None
     # With a time limit: after a few timed steps, if the measured rate cannot reach ``steps`` in
     # time, end the run (and the cosine decay) at the step count that fits, so a cut run still
-    # finishes annealed instead of stopping at a high lr (costs one recompile per objective).
+    # finishes annealed instead of stopping at a high lr (the schedule's end is an input of the
+    # compiled update, so this costs no recompile).
     # Resuming such a run later continues toward ``steps`` on the full schedule (the lr rises again).
     fit_schedule_to_time_limit: bool = True
     nonfinite: str = "off"  # NaN/inf updates: "off" (apply, count), "skip" (drop, count), "raise"
@@ -125,18 +126,24 @@ PRESETS: dict[str, TrainConfig] = {
 }
 
 
+def lr_at(cfg: TrainConfig, step, total) -> jax.Array:
+    """The learning rate of update ``step`` (0-based) of a schedule ending at ``total``: linear
+    warmup from 0 to ``cfg.lr`` over ``min(warmup_steps, total - 1)`` steps, then cosine decay to
+    ``END_LR_FRACTION * lr`` at ``total`` (optax's warmup_cosine_decay_schedule). ``step`` and
+    ``total`` may be traced: ``fit`` passes the schedule's end into the compiled update, so ending
+    a run earlier (to fit a time limit) needs no recompile."""
+    step, total = jnp.asarray(step, jnp.float32), jnp.asarray(total, jnp.float32)
+    warmup = jnp.minimum(float(cfg.warmup_steps), total - 1.0)
+    end_lr = cfg.lr * END_LR_FRACTION
+    frac = jnp.clip((step - warmup) / (jnp.maximum(total, warmup + 1.0) - warmup), 0.0, 1.0)
+    decayed = end_lr + (cfg.lr - end_lr) * 0.5 * (1.0 + jnp.cos(jnp.pi * frac))
+    return jnp.where(step < warmup, cfg.lr * step / jnp.maximum(warmup, 1.0), decayed)
+
+
 def make_lr_schedule(cfg: TrainConfig, total_steps: int | None = None) -> optax.Schedule:
-    """Linear warmup from 0 to ``cfg.lr`` over ``warmup_steps``, then cosine decay to
-    ``END_LR_FRACTION * lr`` at ``total_steps`` (default ``cfg.steps``)."""
+    """``lr_at`` as an optax schedule ``step -> lr`` ending at ``total_steps`` (default ``cfg.steps``)."""
     total = cfg.steps if total_steps is None else total_steps
-    warmup = min(cfg.warmup_steps, total - 1)
-    return optax.warmup_cosine_decay_schedule(
-        init_value=0.0,
-        peak_value=cfg.lr,
-        warmup_steps=warmup,
-        decay_steps=max(total, warmup + 1),
-        end_value=cfg.lr * END_LR_FRACTION,
-    )
+    return lambda step: lr_at(cfg, step, total)
 
 
 def _decay_mask(params):
@@ -144,14 +151,23 @@ def _decay_mask(params):
     return jax.tree.map(lambda p: jnp.ndim(p) >= 2, params)
 
 
-def make_optimizer(cfg: TrainConfig, total_steps: int | None = None) -> optax.GradientTransformation:
-    """Global-norm clipping followed by AdamW with the warmup-cosine schedule (ending at
-    ``total_steps``, default ``cfg.steps``). The optimizer state's structure does not depend on
-    ``total_steps``, so a state can move to an optimizer with another schedule."""
+def make_optimizer(cfg: TrainConfig) -> optax.GradientTransformation:
+    """Global-norm clipping followed by AdamW at unit learning rate: its updates are the negative
+    AdamW direction (Adam step plus decoupled weight decay), which ``fit``'s update scales by
+    ``lr_at(cfg, step, end)``; that product is AdamW with the warmup-cosine schedule, with the
+    schedule's end a traced input instead of a constant of the optimizer."""
     return optax.chain(
         optax.clip_by_global_norm(cfg.grad_clip),
-        optax.adamw(make_lr_schedule(cfg, total_steps), weight_decay=cfg.weight_decay, mask=_decay_mask),
+        optax.adamw(1.0, weight_decay=cfg.weight_decay, mask=_decay_mask),
     )
+
+
+def apply_optimizer(tx, cfg: TrainConfig, grads, opt_state, params, step, end):
+    """One optimizer step of ``tx = make_optimizer(cfg)`` at learning rate ``lr_at(cfg, step, end)``:
+    returns (new params, new optimizer state, lr)."""
+    updates, opt_state = tx.update(grads, opt_state, params)
+    lr = lr_at(cfg, step, end)
+    return optax.apply_updates(params, jax.tree.map(lambda u: (lr * u).astype(u.dtype), updates)), opt_state, lr
 
 
 def steps_that_fit(done: int, steps: int, rate: float, seconds_left: float, safety: float = 0.9) -> int:
@@ -194,12 +210,13 @@ def _cast_floats(tree, dtype):
     )
 
 
-def _make_update(graphdef, loss_fn: LossFn, tx, lr_schedule, bf16: bool, index: int = 0, nonfinite: str = "off",
-                 ema_decay: float = 0.0):
-    """The pure update for objective number ``index``:
-    (state, health, batch, rng) -> (state, health, metrics)."""
+def _make_update(graphdef, loss_fn: LossFn, tx, cfg: TrainConfig, index: int = 0):
+    """The pure update for objective number ``index``, with ``tx = make_optimizer(cfg)``:
+    (state, health, batch, rng, end) -> (state, health, metrics), ``end`` int32[] the step the
+    learning-rate schedule ends at (``lr_at``)."""
+    bf16, nonfinite, ema_decay = cfg.bf16, cfg.nonfinite, cfg.ema_decay
 
-    def update(state: TrainState, health: dict, batch: dict, rng: jax.Array):
+    def update(state: TrainState, health: dict, batch: dict, rng: jax.Array, end: jax.Array):
         def objective(params):
             if bf16:  # compute in bf16; the cast is differentiated, so grads arrive in f32
                 params, batch_c = _cast_floats(params, jnp.bfloat16), _cast_floats(batch, jnp.bfloat16)
@@ -212,10 +229,9 @@ def _make_update(graphdef, loss_fn: LossFn, tx, lr_schedule, bf16: bool, index: 
             return jnp.asarray(loss, jnp.float32), (metrics, rest)
 
         (loss, (metrics, rest)), grads = jax.value_and_grad(objective, has_aux=True)(state.params)
-        updates, opt_state = tx.update(grads, state.opt_state, state.params)
-        params = optax.apply_updates(state.params, updates)
+        params, opt_state, lr = apply_optimizer(tx, cfg, grads, state.opt_state, state.params, state.step, end)
         out = {k: jnp.asarray(v, jnp.float32) for k, v in metrics.items()}
-        out.update(loss=loss, grad_norm=optax.tree.norm(grads), lr=lr_schedule(state.step))
+        out.update(loss=loss, grad_norm=optax.tree.norm(grads), lr=lr)
         finite = jnp.all(jnp.stack([jnp.all(jnp.isfinite(v)) for v in out.values()]))
         if nonfinite == "skip":  # drop the update; the step (and with it the data order) advances
             params, opt_state, rest = jax.lax.cond(
@@ -397,18 +413,14 @@ def fit(
                     f"out_dir {out_dir!r} holds a checkpoint at step {start} beyond cfg.steps={cfg.steps}"
                 )
 
-    def compiled_updates(total_steps: int) -> dict:
-        tx_t, sched = make_optimizer(cfg, total_steps), make_lr_schedule(cfg, total_steps)
-        return {
-            name: jax.jit(
-                _make_update(graphdef, fn, tx_t, sched, cfg.bf16, names.index(name), cfg.nonfinite, cfg.ema_decay),
-                donate_argnums=(0, 1),
-                out_shardings=None if mesh is None else (state_sharding, shd.replicated(mesh), shd.replicated(mesh)),
-            )
-            for name, fn in losses.items()
-        }
-
-    updates = compiled_updates(cfg.steps)
+    updates = {
+        name: jax.jit(
+            _make_update(graphdef, fn, tx, cfg, names.index(name)),
+            donate_argnums=(0, 1),
+            out_shardings=None if mesh is None else (state_sharding, shd.replicated(mesh), shd.replicated(mesh)),
+        )
+        for name, fn in losses.items()
+    }
     end = cfg.steps  # the step the run (and its schedule) ends at; shrinks to fit a time limit
     # Timed steps for the rate estimate: from the end of the first (compiling) step. A step whose
     # objective runs for the first time (a curriculum switching objectives inside the window, e.g.
@@ -443,7 +455,8 @@ def fit(
             if timing and first_call:
                 jax.block_until_ready(state)
                 t_first = time.perf_counter()
-            state, health, metrics = updates[name](state, health, batch, jax.random.fold_in(base_key, step))
+            state, health, metrics = updates[name](state, health, batch, jax.random.fold_in(base_key, step),
+                                                   np.int32(end))
             if timing and first_call:
                 metrics["loss"].block_until_ready()
                 t_compiling += time.perf_counter() - t_first
@@ -464,12 +477,13 @@ def fit(
                     metrics["loss"].block_until_ready()
                     now = time.perf_counter()
                     rate = max(rate_steps - n_compiling, 1) / max(now - t_timed - t_compiling, 1e-6)
-                    # leave room for recompiling each objective once (about as long as step one took)
-                    fit_end = steps_that_fit(done, cfg.steps, rate, deadline - now - (t_timed - t_begin) * len(updates))
+                    # leave room for compiling each objective not run yet (about as long as step one took)
+                    reserve = (t_timed - t_begin) * (len(updates) - len(compiled))
+                    fit_end = steps_that_fit(done, cfg.steps, rate, deadline - now - reserve)
                     if fit_end < cfg.steps:
                         print(f"fit: at {rate:.1f} steps/s the time limit allows about "
                               f"{fit_end} of {cfg.steps} steps; the schedule now ends there", flush=True)
-                        end, updates = fit_end, compiled_updates(fit_end)
+                        end = fit_end
                         bar.total = end
             out_of_time = deadline is not None and time.perf_counter() > deadline
             if done % cfg.log_every == 0 or done == end or out_of_time:
@@ -524,6 +538,8 @@ __all__ = [
     "ema_decay_at",
     "fit",
     "init_health",
+    "apply_optimizer",
+    "lr_at",
     "make_lr_schedule",
     "make_optimizer",
     "steps_that_fit",

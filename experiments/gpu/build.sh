@@ -24,7 +24,10 @@ pack() { local t="$OUT/results.tar.$BASHPID"; tar -C /tmp -cf "$t" results && mv
 ( while sleep 30; do pack; done ) & PACKER=$!
 trap 'kill $PACKER 2>/dev/null' EXIT
 stage() { local limit=$1; shift; echo "== $(date +%T) $*" | tee -a "$OUT/log.txt"
-  timeout "$limit" "$@" 2>&1 | grep -v -e warp -e 'it/s]' -e 's/it]' | tee -a "$OUT/log.txt"; pack; }
+  # progress bars redraw with \r: split them into lines first, so the bar lines are dropped and a
+  # message printed while a bar was drawn (e.g. fit's schedule cut) is kept
+  timeout "$limit" "$@" 2>&1 | stdbuf -oL tr '\r' '\n' | grep --line-buffered -v -e warp -e 'it/s]' -e 's/it]' -e '[0-9]%|' \
+    | tee -a "$OUT/log.txt"; pack; }
 has() { [[ " $STAGES " == *" $1 "* ]]; }
 if has build; then
   stage ${T_BUILD:-440} python3 experiments/build_sim_bundle.py --out /tmp/sim_bundle --data /tmp/sim_data \
