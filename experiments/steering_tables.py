@@ -82,11 +82,12 @@ def pick_episodes(env, seed: int, per_object: int, objects: list[str]):
 
 
 def run_table(env, system, params, cfg, tokenizer, methods, episodes_per_object, scorer, batch, seed, max_samples=5,
-              num_samples=5, on_rows=None):
+              num_samples=5, on_rows=None, on_wall=None):
     """Rows (method, object, trials, successes, contacts...) for ``methods`` sharing one compile.
 
-    Methods run one after another from the same initial scenes; ``on_rows(rows_so_far)`` is called
-    after each, so a run cut short keeps the methods it finished. Returns (rows, wall seconds).
+    Methods run one after another from the same initial scenes; after each, ``on_wall(seconds)``
+    and then ``on_rows(rows_so_far)`` are called, so a run cut short keeps the methods it finished
+    and their wall time. Returns (rows, wall seconds).
     """
     import numpy as np
 
@@ -104,6 +105,8 @@ def run_table(env, system, params, cfg, tokenizer, methods, episodes_per_object,
         res = run_episodes(env, system, params, steer_cfg, cfg.execute_steps, tokenizer, method(m)[1], len(rng_index),
                            seed=seed, num_samples=num_samples, batch=batch, rng_index=rng_index)
         wall += time.time() - t0
+        if on_wall is not None:
+            on_wall(time.time() - t0)
         for o in objects:
             sel = object_of == o
             s, c = res.success[sel], res.contact[sel]
@@ -131,11 +134,13 @@ def run_groups(env, system, params, cfg, tokenizer, groups, episodes_per_object,
         if not methods or (oracle and not oracle_trials):
             continue
         eps = {o: i[:oracle_trials] for o, i in episodes_per_object.items()} if oracle else episodes_per_object
-        done = list(rows)
-        new_rows, wall = run_table(env, system, params, cfg, tokenizer, methods, eps, scorer, batch, seed,
-                                   on_rows=lambda r, done=done: write(done + r))
-        key = "oracles" if oracle else "learned"
-        walls[key] = walls.get(key, 0.0) + wall
+        done, key = list(rows), "oracles" if oracle else "learned"
+
+        def add_wall(seconds, key=key):
+            walls[key] = walls.get(key, 0.0) + seconds
+
+        new_rows, _ = run_table(env, system, params, cfg, tokenizer, methods, eps, scorer, batch, seed,
+                                on_rows=lambda r, done=done: write(done + r), on_wall=add_wall)
         rows += new_rows
     return rows
 

@@ -51,19 +51,29 @@ def test_resume_refuses_a_file_from_other_weights_or_trial_counts(tmp_path, chan
 def test_run_groups_skips_the_methods_an_earlier_part_measured(monkeypatch):
     ran = []
 
-    def fake_run_table(env, system, params, cfg, tok, methods, eps, scorer, batch, seed, on_rows=None):
+    def fake_run_table(env, system, params, cfg, tok, methods, eps, scorer, batch, seed, on_rows=None, on_wall=None):
         ran.append((methods, scorer, len(eps["phone"])))
-        return [_row(m) for m in methods], 1.0
+        rows = []
+        for m in methods:
+            on_wall(1.0)
+            rows.append(_row(m))
+            on_rows(rows)
+        return rows, float(len(methods))
 
     monkeypatch.setattr(st, "run_table", fake_run_table)
     written, walls = [], {}
+    walls_when_written = []
+    write = lambda rows: (written.append(rows), walls_when_written.append(dict(walls)))  # noqa: E731
     rows = st.run_groups(None, None, None, None, None, st.OOD_RUN_ORDER, {"phone": list(range(4))}, 2, 4, 0, walls,
-                         written.append, prior_rows=[_row("policy"), _row("policy+steer")])
+                         write, prior_rows=[_row("policy"), _row("policy+steer")])
     assert ran == [(("full",), "world_model", 4), (st.ORACLES, "oracle", 2), (("primitives+steer",), "world_model", 4),
                    (("random",), "none", 4)]
     assert [r["method"] for r in rows] == ["policy", "policy+steer", "full", *st.ORACLES, "primitives+steer",
                                            "random"]
-    assert walls == {"learned": 3.0, "oracles": 1.0}
+    assert walls == {"learned": 3.0, "oracles": 2.0}
+    # every file write already counts the method it adds (a run cut after it keeps its wall time)
+    assert [sum(w.values()) for w in walls_when_written] == [1.0, 2.0, 3.0, 4.0, 5.0]
+    assert [len(r) for r in written] == [3, 4, 5, 6, 7]
 
 
 def test_fingerprint_follows_the_files_not_the_folder(tmp_path):
