@@ -107,3 +107,22 @@ def test_score_horizon_clip_scores_sum_to_the_probe_scores(probed):
     rows = sh.selection_rows(out["gain"], out["source"], scores, (1, h))
     assert len(rows) == 4 * 2 * 2
     assert all(r["primitive_rate"] == 0.0 for r in rows if r["candidates"] == "policy_samples")
+
+
+def test_candidate_action_stats(probed):
+    """experiments/candidate_actions.py: a translation primitive moves exactly
+    primitive_displacement / H per step without rotating, the gripper primitives not at all;
+    the data-kind actions come back per step with the recorded width."""
+    from test_benchmarks import load_script
+
+    from dreamsteer_jax.steer.candidates import source_groups
+
+    ca = load_script("experiments/candidate_actions.py")
+    out, cfg, h = probed["out"], probed["steer_cfg"], probed["cfg"].policy.horizon
+    groups = source_groups(out["source"], "policy_samples")
+    up = ca.action_stats(out["actions"][groups["up"]])
+    assert up["n"] == STATES * h and up["drot_mean"] < 1e-6
+    assert up["dp_mean"] == pytest.approx(cfg.primitive_displacement / h, rel=1e-4)
+    assert ca.action_stats(out["actions"][groups["gripper_close"]])["grip_mean"] == 1.0
+    acts = ca.data_actions(probed["env"], "primitives", episodes=2, steps=3, seed=0)
+    assert acts.shape == (2, 3, 7) and np.isfinite(np.asarray(acts)).all()

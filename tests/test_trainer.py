@@ -80,6 +80,19 @@ def test_lr_at_is_optaxs_warmup_cosine_and_takes_a_traced_end(warmup, total):
     assert traced._cache_size() == 1
 
 
+def test_a_shortened_schedule_is_the_whole_one_compressed():
+    """Cut to a fraction of cfg.steps (a time limit), the warmup shrinks in proportion, so the run
+    still reaches the peak early and anneals to the end value."""
+    from dreamsteer_jax.train.trainer import END_LR_FRACTION, lr_at
+
+    cfg = TrainConfig(steps=2500, lr=3e-4, warmup_steps=200)
+    assert float(lr_at(cfg, 200, 2500)) == pytest.approx(cfg.lr)
+    assert float(lr_at(cfg, 5, 52)) == pytest.approx(cfg.lr, rel=2e-3)  # warmup 200 * 52 / 2500 = 4.16
+    assert float(lr_at(cfg, 3, 52)) < cfg.lr
+    assert float(lr_at(cfg, 52, 52)) == pytest.approx(cfg.lr * END_LR_FRACTION, rel=1e-4)
+    assert float(lr_at(cfg, 40, 52)) < 0.3 * cfg.lr
+
+
 def test_optimizer_clips_global_norm():
     cfg = TrainConfig(steps=10, lr=1.0, warmup_steps=0, weight_decay=0.0, grad_clip=0.5)
     tx = make_optimizer(cfg)

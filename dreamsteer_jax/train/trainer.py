@@ -128,12 +128,15 @@ PRESETS: dict[str, TrainConfig] = {
 
 def lr_at(cfg: TrainConfig, step, total) -> jax.Array:
     """The learning rate of update ``step`` (0-based) of a schedule ending at ``total``: linear
-    warmup from 0 to ``cfg.lr`` over ``min(warmup_steps, total - 1)`` steps, then cosine decay to
-    ``END_LR_FRACTION * lr`` at ``total`` (optax's warmup_cosine_decay_schedule). ``step`` and
-    ``total`` may be traced: ``fit`` passes the schedule's end into the compiled update, so ending
-    a run earlier (to fit a time limit) needs no recompile."""
+    warmup from 0 to ``cfg.lr``, then cosine decay to ``END_LR_FRACTION * lr`` at ``total``
+    (optax's warmup_cosine_decay_schedule at ``total == cfg.steps``). A schedule ending before
+    ``cfg.steps`` is the whole one compressed: its warmup shrinks in proportion
+    (``warmup_steps * total / steps``, at most ``total - 1``), so a run cut to fit a time limit
+    still anneals instead of spending its steps warming up. ``step`` and ``total`` may be traced:
+    ``fit`` passes the schedule's end into the compiled update, so ending a run earlier needs no
+    recompile."""
     step, total = jnp.asarray(step, jnp.float32), jnp.asarray(total, jnp.float32)
-    warmup = jnp.minimum(float(cfg.warmup_steps), total - 1.0)
+    warmup = jnp.minimum(cfg.warmup_steps * jnp.minimum(1.0, total / cfg.steps), total - 1.0)
     end_lr = cfg.lr * END_LR_FRACTION
     frac = jnp.clip((step - warmup) / (jnp.maximum(total, warmup + 1.0) - warmup), 0.0, 1.0)
     decayed = end_lr + (cfg.lr - end_lr) * 0.5 * (1.0 + jnp.cos(jnp.pi * frac))
