@@ -7,9 +7,13 @@ Compares per-step action statistics (translation and rotation norms, gripper cha
     value are trained on), ``--episodes`` episodes of ``--steps`` control steps each, no rendering;
   - each candidate source (the policy samples as FK deltas, each primitive) at the probe states
     (``eval.probe.probe_batches``, heldout_ood), beside their mean value score on true and on
-    imagined frames and their true progress gain.
+    imagined frames, their true progress gain, and the per-step pair scores of their imagined and
+    real clips (``eval.probe.clip_scores``, consecutive rule: the steps sum to the scores).
 Writes ``candidate_actions.json`` rows ``{"group", "kind" ("data"|"candidate"), "n", "dp_mean", "dp_p90",
-"drot_mean", "grip_mean", "grip_binary_share", ["score_real", "score_imagined", "gain"]}``.
+"drot_mean", "grip_mean", "grip_binary_share", ["score_real", "score_imagined", "gain",
+"imagined_per_step", "real_per_step"]}``; its summary holds ``decoding_gap``: the value's pair score
+from each probe state's true frame to the same frame through the tokenizer (encode -> decode),
+which is 0 for a critic that does not read decoding as progress.
 """
 
 from __future__ import annotations
@@ -69,7 +73,7 @@ def main(args: Args) -> None:
 
     from dreamsteer_jax.bundle import load_bundle
     from dreamsteer_jax.eval.closed_loop import instruction_table
-    from dreamsteer_jax.eval.probe import probe_batches
+    from dreamsteer_jax.eval.probe import clip_scores, probe_batches
     from dreamsteer_jax.eval.report import run_meta, write_results
     from dreamsteer_jax.models import text as text_lib
     from dreamsteer_jax.sim import expert as expert_lib
@@ -86,19 +90,31 @@ def main(args: Args) -> None:
         print(rows[-1], flush=True)
     env = make_env("heldout_ood", cfg.env)
     table = jnp.asarray(instruction_table(env, text_lib.Tokenizer.from_config(cfg.policy.text)))
-    outs = [jax.device_get(o) for _, _, o in probe_batches(env, system, cfg.steer, params, table, args.states,
-                                                           args.batch, args.seed)]
-    res = {k: np.concatenate([o[k] for o in outs]) for k in ("source", "actions", "score_real", "score_imagined",
-                                                             "gain")}
+    per_step = clip_scores(system, params)
+    gap = jax.jit(jax.vmap(lambda a, b, tok: system.value.progress(params.value, a, b, tok)))
+    keys = ("source", "actions", "score_real", "score_imagined", "gain")
+    res = {k: [] for k in (*keys, "imagined_per_step", "real_per_step", "decoding_gap")}
+    for _, tokens, out in probe_batches(env, system, cfg.steer, params, table, args.states, args.batch, args.seed):
+        scores = per_step(tokens, out)
+        out = jax.device_get(out)
+        for k in keys:
+            res[k].append(out[k])
+        res["imagined_per_step"].append(np.asarray(scores["imagined", "consecutive"]))
+        res["real_per_step"].append(np.asarray(scores["real", "consecutive"]))
+        res["decoding_gap"].append(np.asarray(gap(out["current"], out["current_decoded"], tokens)))
+    res = {k: np.concatenate(v) for k, v in res.items()}
     for name, mask in source_groups(res["source"], "policy_samples").items():
         rows.append({"group": name, "kind": "candidate", **action_stats(res["actions"][mask]),
-                     **{k: float(res[k][mask].mean()) for k in ("score_real", "score_imagined", "gain")}})
+                     **{k: float(res[k][mask].mean()) for k in ("score_real", "score_imagined", "gain")},
+                     **{k: np.round(res[k][mask].mean(0), 4).tolist() for k in ("imagined_per_step", "real_per_step")}})
         print(rows[-1], flush=True)
+    summary = {"decoding_gap": {"mean": float(res["decoding_gap"].mean()), "std": float(res["decoding_gap"].std()),
+                                "n": int(res["decoding_gap"].size)}}
+    print(summary, flush=True)
     cols = ["group", "kind", "n", "dp_mean", "dp_p90", "drot_mean", "grip_mean", "grip_binary_share", "score_real",
             "score_imagined", "gain"]
-    write_results("candidate_actions", rows, {}, run_meta("candidate_actions", args.preset, args.seed, time.time() - t0,
-                                                          config=dataclasses.asdict(args)),
-                  args.results, columns=cols,
+    meta = run_meta("candidate_actions", args.preset, args.seed, time.time() - t0, config=dataclasses.asdict(args))
+    write_results("candidate_actions", rows, summary, meta, args.results, columns=cols,
                   notes="dp / drot: per-step translation (m) and rotation (rad) norms; grip: the gripper channel "
                         "(data: 0 open / 1 closed commands).")
 

@@ -39,41 +39,6 @@ class Args:
     results: str = "results"
 
 
-def pair_scores(progress, current, frames):
-    """Per-step consecutive [C, H] and anchored [C, H] progress of clips ``frames`` [C, H, h, w, 3]
-    after the ``current`` frame [h, w, 3]; ``progress(a, b)`` is the value model's pair score."""
-    import jax
-    import jax.numpy as jnp
-
-    def one(fr):
-        clip = jnp.concatenate([current[None], fr], 0)
-        return jax.vmap(progress)(clip[:-1], clip[1:]), jax.vmap(lambda b: progress(current, b))(fr)
-
-    return jax.vmap(one)(frames)
-
-
-def clip_scores(system, params):
-    """A jitted ``(tokens, out) -> {(frames, rule): [S, C, H]}``: per-step pair scores of a probe
-    batch (``out`` from ``eval.probe``), for frames in (imagined, real) and rule in (consecutive,
-    anchored). Imagined clips start from the probe's ``current_decoded`` frame, real ones from its
-    ``current`` frame, as its ``score_imagined`` and ``score_real`` do: summed over H, consecutive
-    gives those scores."""
-    import jax
-
-    def one(tokens, current_decoded, current, imagined, real):
-        progress = lambda a, b: system.value.progress(params.value, a, b, tokens)  # noqa: E731
-        return pair_scores(progress, current_decoded, imagined), pair_scores(progress, current, real)
-
-    batched = jax.jit(jax.vmap(one))
-
-    def score_batch(tokens, out) -> dict:
-        (ci, ai), (cr, ar) = batched(tokens, out["current_decoded"], out["current"], out["imagined"], out["real"])
-        return {("imagined", "consecutive"): ci, ("imagined", "anchored"): ai,
-                ("real", "consecutive"): cr, ("real", "anchored"): ar}
-
-    return score_batch
-
-
 def selection_rows(gain, source, scores: dict, horizons) -> list[dict]:
     """Rows of selection gain per (frames, rule, k, candidates). ``gain`` [S, C], ``source`` [S, C],
     ``scores[(frames, rule)]`` [S, C, H] per-step pair scores."""
@@ -95,7 +60,7 @@ def main(args: Args) -> None:
 
     from dreamsteer_jax.bundle import load_bundle
     from dreamsteer_jax.eval.closed_loop import instruction_table
-    from dreamsteer_jax.eval.probe import policy_sample_argmax, probe_batches, selection
+    from dreamsteer_jax.eval.probe import clip_scores, policy_sample_argmax, probe_batches, selection
     from dreamsteer_jax.eval.report import markdown_table, run_meta, write_results
     from dreamsteer_jax.models import text as text_lib
     from dreamsteer_jax.sim.env import make_env

@@ -11,7 +11,7 @@ import pytest
 
 from dreamsteer_jax.bundle import random_bundle
 from dreamsteer_jax.eval.closed_loop import instruction_table
-from dreamsteer_jax.eval.probe import make_probe, probe_states
+from dreamsteer_jax.eval.probe import clip_scores, make_probe, probe_states
 from dreamsteer_jax.models import text as text_lib
 from dreamsteer_jax.sim.env import make_env
 from dreamsteer_jax.steer.candidates import SOURCE_PRIMITIVE
@@ -97,7 +97,7 @@ def test_score_horizon_clip_scores_sum_to_the_probe_scores(probed):
 
     sh = load_script("experiments/score_horizon.py")
     out, h = probed["out"], probed["cfg"].policy.horizon
-    scores = sh.clip_scores(probed["system"], probed["params"])(probed["tokens"], out)
+    scores = clip_scores(probed["system"], probed["params"])(probed["tokens"], out)
     scores = {k: np.asarray(v) for k, v in scores.items()}
     for frames, probe_key in (("imagined", "score_imagined"), ("real", "score_real")):
         assert scores[frames, "consecutive"].shape == scores[frames, "anchored"].shape == (STATES, SAMPLES + 8, h)

@@ -23,7 +23,9 @@ true simulator and in the world model, and returns per candidate and step:
                           ``cfg.reconstruct_current``, as steer.pipeline scores it)
   source, actions [C], [C, H, 7] where each candidate came from and its actions
 
-``selection(gain, source, pick)`` and ``policy_sample_argmax(score, source)`` (host side, numpy) turn
+``clip_scores(system, params)`` re-scores a probe batch per step (consecutive and anchored pair
+scores of the imagined and real clips). ``selection(gain, source, pick)`` and
+``policy_sample_argmax(score, source)`` (host side, numpy) turn
 per-state picks into the offline selection figures the probing experiments report.
 
 ``probe_states`` drives a batch of held-out episodes with the noisy expert for a few steps so the
@@ -85,6 +87,38 @@ def make_probe(env, system: SteerSystem, cfg: SteerConfig):
 def probe_states(env, rngs: jax.Array, advance_steps: np.ndarray):
     """Initial states advanced by ``advance_steps[i]`` noisy-expert control steps (vmapped)."""
     return _advance_fn(env, int(np.max(advance_steps)))(rngs, jnp.asarray(advance_steps))
+
+
+def pair_scores(progress, current, frames):
+    """Per-step consecutive [C, H] and anchored [C, H] progress of clips ``frames`` [C, H, h, w, 3]
+    after the ``current`` frame [h, w, 3]; ``progress(a, b)`` is the value model's pair score."""
+
+    def one(fr):
+        clip = jnp.concatenate([current[None], fr], 0)
+        return jax.vmap(progress)(clip[:-1], clip[1:]), jax.vmap(lambda b: progress(current, b))(fr)
+
+    return jax.vmap(one)(frames)
+
+
+def clip_scores(system, params):
+    """A jitted ``(tokens, out) -> {(frames, rule): [S, C, H]}``: per-step pair scores of a probe
+    batch (``out`` from ``eval.probe``), for frames in (imagined, real) and rule in (consecutive,
+    anchored). Imagined clips start from the probe's ``current_decoded`` frame, real ones from its
+    ``current`` frame, as its ``score_imagined`` and ``score_real`` do: summed over H, consecutive
+    gives those scores."""
+
+    def one(tokens, current_decoded, current, imagined, real):
+        progress = lambda a, b: system.value.progress(params.value, a, b, tokens)  # noqa: E731
+        return pair_scores(progress, current_decoded, imagined), pair_scores(progress, current, real)
+
+    batched = jax.jit(jax.vmap(one))
+
+    def score_batch(tokens, out) -> dict:
+        (ci, ai), (cr, ar) = batched(tokens, out["current_decoded"], out["current"], out["imagined"], out["real"])
+        return {("imagined", "consecutive"): ci, ("imagined", "anchored"): ai,
+                ("real", "consecutive"): cr, ("real", "anchored"): ar}
+
+    return score_batch
 
 
 def selection(gain: np.ndarray, source: np.ndarray, pick: np.ndarray) -> dict:
