@@ -114,6 +114,28 @@ def test_reconstruct_applied_to_a_fraction():
         VT.value_pairs(raw, TOK, cfg, np.random.default_rng(1), reconstruct=lambda x: x.astype(np.float32))
 
 
+def test_decoding_pairs_are_a_frame_and_its_reconstruction_at_label_zero():
+    raw = VT.fake_batch(64, 12, seed=6)
+    invert = lambda x: 255 - x  # noqa: E731
+    cfg = dataclasses.replace(CFG, recon_fraction=0.5, decoding_pair_fraction=0.4)
+    pairs = VT.value_pairs(raw, TOK, cfg, np.random.default_rng(1), reconstruct=invert)
+    def decoding_pairs(p):  # a frame against its own reconstruction, labelled 0
+        return ((p["image_next"] == 255 - p["image_prev"]).all(axis=(1, 2, 3)) & (p["weight"] > 0)
+                & (p["gain"] == 0) & (p["label"] == 0))
+
+    assert 0.2 < decoding_pairs(pairs).mean() < 0.6
+    without = VT.value_pairs(raw, TOK, dataclasses.replace(cfg, decoding_pair_fraction=0.0), np.random.default_rng(1),
+                             reconstruct=invert)
+    assert decoding_pairs(without).mean() < 0.05
+    # off (the default), the pairs are exactly those of the config without the field
+    base = dataclasses.replace(CFG, recon_fraction=0.5)
+    np.testing.assert_array_equal(VT.value_pairs(raw, TOK, base, np.random.default_rng(1), reconstruct=invert)["label"],
+                                  VT.value_pairs(raw, TOK, dataclasses.replace(base, decoding_pair_fraction=0.0),
+                                                 np.random.default_rng(1), reconstruct=invert)["label"])
+    with pytest.raises(ValueError, match="ValueConfig.decoding_pair_fraction"):
+        dataclasses.replace(CFG, decoding_pair_fraction=-0.1)
+
+
 def test_pairwise_ranking_accuracy():
     gains = np.array([0.0, 0.1, 0.2, 0.3])
     groups = np.zeros(4)

@@ -64,6 +64,10 @@ class ValueConfig:
     max_gap: int = 10  # usual gaps 1..max_gap (= H)
     long_gap_prob: float = 0.2  # else a gap up to the window length
     recon_fraction: float = 0.5  # share of pairs passed through ``reconstruct`` when given
+    # share of pairs (with ``reconstruct``) that are one frame against its own reconstruction,
+    # label 0: decoding is not progress (the shipped critic scores a frame's reconstruction +0.14
+    # above the frame, results/cpu/candidate_actions, so the smoothing of imagined clips reads as progress)
+    decoding_pair_fraction: float = 0.0
 
     def __post_init__(self):
         for name in ("image_size", "feature_dim", "hidden", "max_gap"):
@@ -73,7 +77,7 @@ class ValueConfig:
             raise ValueError(f"ValueConfig.view_index: expected >= 0, got {self.view_index}")
         if not self.label_scale > 0:
             raise ValueError(f"ValueConfig.label_scale: expected > 0, got {self.label_scale}")
-        for name in ("long_gap_prob", "recon_fraction"):
+        for name in ("long_gap_prob", "recon_fraction", "decoding_pair_fraction"):
             if not 0.0 <= getattr(self, name) <= 1.0:
                 raise ValueError(f"ValueConfig.{name}: expected in [0, 1], got {getattr(self, name)}")
         if len(self.enc_channels) != len(self.enc_strides):

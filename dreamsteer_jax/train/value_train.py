@@ -14,6 +14,8 @@ Decoded frames: at deployment the critic scores frames decoded by the world mode
 tokenizer. With ``reconstruct(images uint8[N, h, w, 3]) -> uint8[N, h, w, 3]`` given, a
 ``recon_fraction`` share of the pairs is passed through it: half of those in both frames, half
 in the later frame only (the deployment case j = 1: a real o_t next to an imagined o_t+1).
+``decoding_pair_fraction`` more of them pair a frame with its own reconstruction, label 0, so
+that decoding itself does not read as progress.
 
 ``tokenizer_reconstruct(vision, vision_params, V)`` builds that function from the frozen visual
 tokenizer (``models.vision.VisualTokenizer`` protocol).
@@ -110,11 +112,16 @@ def value_pairs(
         p = int(rng.integers(0, n - gap))
         i_idx[e], j_idx[e], weight[e] = steps[p], steps[p + gap], 1.0
     rows = np.arange(b)
-    prev, nxt = frames[rows, i_idx], frames[rows, j_idx]
-    if reconstruct is not None and cfg.recon_fraction > 0:
+    if reconstruct is not None and (cfg.recon_fraction > 0 or cfg.decoding_pair_fraction > 0):
         u = rng.random(b)
         both = u < cfg.recon_fraction / 2
         next_only = ~both & (u < cfg.recon_fraction)
+        if cfg.decoding_pair_fraction > 0:  # drawn only when on: other configs keep their pairs
+            same = (rng.random(b) < cfg.decoding_pair_fraction) & (weight > 0)
+            j_idx = np.where(same, i_idx, j_idx)
+            both, next_only = both & ~same, next_only | same
+    prev, nxt = frames[rows, i_idx], frames[rows, j_idx]
+    if reconstruct is not None and (cfg.recon_fraction > 0 or cfg.decoding_pair_fraction > 0):
         prev = np.where(both[:, None, None, None], _apply_reconstruct(reconstruct, prev), prev)
         nxt = np.where((both | next_only)[:, None, None, None], _apply_reconstruct(reconstruct, nxt), nxt)
     gain = progress[rows, j_idx] - progress[rows, i_idx]
