@@ -339,8 +339,15 @@ def test_steps_that_fit():
 
 def test_time_limit_fits_the_schedule():
     """A run whose rate cannot reach cfg.steps in its time limit ends its cosine decay early (low lr
-    at the end), where the same run without fitting stops near the peak lr."""
+    at the end), where the same run without fitting stops near the peak lr. The schedule's end is a
+    traced input of the update, so ending it early compiles nothing new (one trace)."""
     import time as time_lib
+
+    traces = {"n": 0}
+
+    def counted(model, batch, rng):
+        traces["n"] += 1  # runs while tracing only
+        return mse(model, batch, rng)
 
     def slow_batch(step):
         time_lib.sleep(0.04)
@@ -350,7 +357,8 @@ def test_time_limit_fits_the_schedule():
     # slow machine whose first compile takes a few seconds
     cfg = TrainConfig(steps=300, batch_size=8, lr=1e-2, warmup_steps=5, log_every=1, ckpt_every=1000,
                       time_limit_s=4.0)
-    _, fitted = fit(Tiny(nnx.Rngs(0)), {"mse": mse}, lambda s: "mse", slow_batch, cfg, None, progress=False)
+    _, fitted = fit(Tiny(nnx.Rngs(0)), {"mse": counted}, lambda s: "mse", slow_batch, cfg, None, progress=False)
+    assert traces["n"] == 1
     _, plain = fit(Tiny(nnx.Rngs(0)), {"mse": mse}, lambda s: "mse", slow_batch,
                    dataclasses.replace(cfg, fit_schedule_to_time_limit=False), None, progress=False)
     assert fitted[-1]["step"] < cfg.steps and plain[-1]["step"] < cfg.steps
@@ -374,24 +382,3 @@ def test_time_limit_rate_leaves_out_a_new_objectives_compile():
                      get_batch, cfg, None, progress=False)
     assert history[-1]["step"] == cfg.steps
 
-
-def test_fitting_the_schedule_does_not_recompile():
-    """Ending the schedule early (time limit) changes a traced input of the update, not the
-    compiled program: each objective traces once, and the lr still anneals to the new end."""
-    import time as time_lib
-
-    traces = {"n": 0}
-
-    def counted(model, batch, rng):
-        traces["n"] += 1
-        return mse(model, batch, rng)
-
-    def slow_batch(step):
-        time_lib.sleep(0.04)
-        return get_batch(step)
-
-    cfg = TrainConfig(steps=300, batch_size=8, lr=1e-2, warmup_steps=5, log_every=1, ckpt_every=1000,
-                      time_limit_s=4.0)
-    _, history = fit(Tiny(nnx.Rngs(0)), {"mse": counted}, lambda s: "mse", slow_batch, cfg, None, progress=False)
-    assert history[-1]["step"] < cfg.steps and history[-1]["lr"] < 0.4 * cfg.lr
-    assert traces["n"] == 1
