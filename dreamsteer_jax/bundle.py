@@ -152,15 +152,17 @@ def warm_start_component(path: str | os.PathLike, preset: str, cfg: Config, comp
         return trained
     fresh = MODULES[component](_component_cfg(cfg, component), rngs=nnx.Rngs(0))
     state = nnx.state(fresh, nnx.Param)
-    new = traverse_util.flatten_dict(nnx.to_pure_dict(state), sep=".")
-    old = traverse_util.flatten_dict(nnx.to_pure_dict(nnx.state(trained, nnx.Param)), sep=".")
-    for name, value in old.items():
-        if name not in new:
+    # tuple keys: layer lists give integer path entries (the value model's conv stack)
+    new = traverse_util.flatten_dict(nnx.to_pure_dict(state))
+    old = traverse_util.flatten_dict(nnx.to_pure_dict(nnx.state(trained, nnx.Param)))
+    for key, value in old.items():
+        name = ".".join(map(str, key))
+        if key not in new:
             raise ValueError(f"warm start from '{path}': {component} parameter {name} has no place in the new config")
-        if new[name].shape != value.shape:
+        if new[key].shape != value.shape:
             raise ValueError(f"warm start from '{path}': {component} parameter {name}: "
-                             f"expected shape {new[name].shape}, the bundle has {value.shape}")
-    nnx.replace_by_pure_dict(state, traverse_util.unflatten_dict({**new, **old}, sep="."))
+                             f"expected shape {new[key].shape}, the bundle has {value.shape}")
+    nnx.replace_by_pure_dict(state, traverse_util.unflatten_dict({**new, **old}))
     nnx.update(fresh, state)
     return fresh
 

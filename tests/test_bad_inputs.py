@@ -700,3 +700,15 @@ def test_warm_start_adds_new_parameters_and_refuses_reshaped_ones(tmp_path):
     with pytest.raises(ValueError, match=r"world_model parameter .*: expected shape"):
         bundle_lib.warm_start_component(path, "tiny", get_config("tiny", ["world_model.control_hidden=32"]),
                                         "world_model")
+
+
+def test_warm_start_of_a_model_with_layer_lists(tmp_path):
+    """The value model keeps its conv stack in a list (integer path entries); warm-starting it
+    under a training-only config change (the bundle predates the field) keeps every weight."""
+    path = tmp_path / "base"
+    bundle_lib.save_random_bundle(path, "tiny", seed=0)
+    base = bundle_lib.load_component(path, get_config("tiny"), "value")
+    warm = bundle_lib.warm_start_component(path, "tiny", get_config("tiny", ["value.decoding_pair_fraction=0.2"]),
+                                           "value")
+    for a, b in zip(jax.tree.leaves(nnx.state(base, nnx.Param)), jax.tree.leaves(nnx.state(warm, nnx.Param))):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
