@@ -48,22 +48,14 @@ def action_stats(actions) -> dict:
 
 
 def data_actions(env, kind: str, episodes: int, steps: int, seed: int):
-    """Executed actions [episodes, steps, 7] of data kind ``kind`` from fresh resets."""
+    """Executed actions [episodes, steps, 7] of data kind ``kind`` from fresh resets
+    (``sim.expert.run_episodes``)."""
     import jax
-    import jax.numpy as jnp
 
     from dreamsteer_jax.sim import expert as expert_lib
 
-    policy, noise = expert_lib.POLICIES[kind], expert_lib.policy_noise(kind)
-
-    def episode(rng):
-        def body(state, t):
-            a = env.executed_action(policy(env, state, jax.random.fold_in(rng, t), noise))
-            return env.step(state, a), a
-
-        return jax.lax.scan(body, env.reset(rng), jnp.arange(steps))[1]
-
-    return jax.jit(jax.vmap(episode))(jax.random.split(jax.random.key(seed), episodes))
+    rngs = jax.random.split(jax.random.key(seed), episodes)
+    return expert_lib.run_episodes(env, expert_lib.POLICIES[kind], rngs, expert_lib.policy_noise(kind), steps)[2]
 
 
 def main(args: Args) -> None:

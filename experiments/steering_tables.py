@@ -87,7 +87,7 @@ def run_table(env, system, params, cfg, tokenizer, methods, episodes_per_object,
 
     Methods run one after another from the same initial scenes; after each, ``on_wall(seconds)``
     and then ``on_rows(rows_so_far)`` are called, so a run cut short keeps the methods it finished
-    and their wall time. Returns (rows, wall seconds).
+    and their wall time. Returns the rows.
     """
     import numpy as np
 
@@ -99,12 +99,11 @@ def run_table(env, system, params, cfg, tokenizer, methods, episodes_per_object,
     objects = list(episodes_per_object)
     rng_index = np.concatenate([episodes_per_object[o] for o in objects])
     object_of = np.concatenate([[o] * len(episodes_per_object[o]) for o in objects])
-    rows, wall = [], 0.0
+    rows = []
     for m in methods:
         t0 = time.time()
         res = run_episodes(env, system, params, steer_cfg, cfg.execute_steps, tokenizer, method(m)[1], len(rng_index),
                            seed=seed, num_samples=num_samples, batch=batch, rng_index=rng_index)
-        wall += time.time() - t0
         if on_wall is not None:
             on_wall(time.time() - t0)
         for o in objects:
@@ -118,7 +117,7 @@ def run_table(env, system, params, cfg, tokenizer, methods, episodes_per_object,
               f"success {res.success.mean():.3f}, contact {res.contact.mean():.3f}", flush=True)
         if on_rows is not None:
             on_rows(rows)
-    return rows, wall
+    return rows
 
 
 def run_groups(env, system, params, cfg, tokenizer, groups, episodes_per_object, oracle_trials, batch, seed, walls,
@@ -139,9 +138,8 @@ def run_groups(env, system, params, cfg, tokenizer, groups, episodes_per_object,
         def add_wall(seconds, key=key):
             walls[key] = walls.get(key, 0.0) + seconds
 
-        new_rows, _ = run_table(env, system, params, cfg, tokenizer, methods, eps, scorer, batch, seed,
-                                on_rows=lambda r, done=done: write(done + r), on_wall=add_wall)
-        rows += new_rows
+        rows += run_table(env, system, params, cfg, tokenizer, methods, eps, scorer, batch, seed,
+                          on_rows=lambda r, done=done: write(done + r), on_wall=add_wall)
     return rows
 
 

@@ -49,7 +49,7 @@ def test_expert_solves_policy_train_episodes():
 @pytest.mark.slow
 def test_expert_solves_a_thin_heldout_object():
     env = make_env("heldout_ood/phone", "tiny")
-    final, info = X.run_episodes(env, X.expert_action, jax.random.split(jax.random.PRNGKey(2), 2), X.ExpertNoise())
+    final, info, _ = X.run_episodes(env, X.expert_action, jax.random.split(jax.random.PRNGKey(2), 2), X.ExpertNoise())
     assert np.all(np.asarray(final.success)) and np.all(np.asarray(final.contact))
     assert info.progress.shape == (2, env.cfg.episode_length)
     assert np.allclose(np.asarray(info.progress)[:, -1], 1.0)

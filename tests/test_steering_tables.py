@@ -58,7 +58,7 @@ def test_run_groups_skips_the_methods_an_earlier_part_measured(monkeypatch):
             on_wall(1.0)
             rows.append(_row(m))
             on_rows(rows)
-        return rows, float(len(methods))
+        return rows
 
     monkeypatch.setattr(st, "run_table", fake_run_table)
     written, walls = [], {}

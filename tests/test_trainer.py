@@ -16,7 +16,7 @@ import pytest
 from flax import nnx
 
 from dreamsteer_jax.train import checkpoint, sharding
-from dreamsteer_jax.train.trainer import TrainConfig, fit, make_lr_schedule, make_optimizer
+from dreamsteer_jax.train.trainer import TrainConfig, fit, lr_at, make_optimizer
 
 
 class Tiny(nnx.Module):
@@ -55,7 +55,9 @@ def params_of(model):
 
 
 def test_lr_schedule_warmup_and_cosine():
-    sched = make_lr_schedule(CFG)
+    def sched(step):
+        return lr_at(CFG, step, CFG.steps)
+
     assert float(sched(0)) == 0.0
     assert float(sched(3)) == pytest.approx(CFG.lr)
     assert float(sched(CFG.steps)) == pytest.approx(0.05 * CFG.lr)

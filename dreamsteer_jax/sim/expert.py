@@ -254,9 +254,10 @@ def _episodes_fn(env: Env, policy: Callable, noise: ExpertNoise, steps: int):
         def body(s, t):
             a = policy(env, s, jax.random.fold_in(rng, t), noise)
             s = env.step(s, a)
-            return s, env.privileged(s)
+            return s, (env.privileged(s), env.executed_action(a))
 
-        return jax.lax.scan(body, state, jnp.arange(steps))
+        final, (info, actions) = jax.lax.scan(body, state, jnp.arange(steps))
+        return final, info, actions
 
     return jax.jit(jax.vmap(one))
 
@@ -264,8 +265,8 @@ def _episodes_fn(env: Env, policy: Callable, noise: ExpertNoise, steps: int):
 def run_episodes(env: Env, policy: Callable, rngs: jax.Array, noise: ExpertNoise, steps: int | None = None):
     """Batched episodes (vmap over ``rngs``, ``lax.scan`` over steps) of a data policy.
 
-    Returns (final states, per-step privileged info with leading axes [B, T]). The compiled
-    function is cached per (env, policy, noise, steps).
+    Returns (final states, per-step privileged info and executed actions [B, T, 7], both with
+    leading axes [B, T]). The compiled function is cached per (env, policy, noise, steps).
     """
     return _episodes_fn(env, policy, noise, int(steps or env.cfg.episode_length))(rngs)
 
@@ -292,7 +293,7 @@ def evaluate_expert(task: str = "policy_train", episodes: int = 64, seed: int = 
         chunk = keys[start:start + batch]
         if chunk.shape[0] < batch:  # keep one compiled shape: pad, then drop the padding
             chunk = jnp.concatenate([chunk, keys[: batch - chunk.shape[0]]])
-        final, _ = run_episodes(env, expert_action, chunk, noise)
+        final, _, _ = run_episodes(env, expert_action, chunk, noise)
         n = min(batch, episodes - start)
         succ += [bool(x) for x in jax.device_get(final.success)[:n]]
         objs += [int(x) for x in jax.device_get(final.target_object)[:n]]

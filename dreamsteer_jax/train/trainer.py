@@ -143,12 +143,6 @@ def lr_at(cfg: TrainConfig, step, total) -> jax.Array:
     return jnp.where(step < warmup, cfg.lr * step / jnp.maximum(warmup, 1.0), decayed)
 
 
-def make_lr_schedule(cfg: TrainConfig, total_steps: int | None = None) -> optax.Schedule:
-    """``lr_at`` as an optax schedule ``step -> lr`` ending at ``total_steps`` (default ``cfg.steps``)."""
-    total = cfg.steps if total_steps is None else total_steps
-    return lambda step: lr_at(cfg, step, total)
-
-
 def _decay_mask(params):
     # Weight decay on matrices/kernels only; biases, norm scales and embeddings of rank 1 are exempt.
     return jax.tree.map(lambda p: jnp.ndim(p) >= 2, params)
@@ -543,7 +537,6 @@ __all__ = [
     "init_health",
     "apply_optimizer",
     "lr_at",
-    "make_lr_schedule",
     "make_optimizer",
     "steps_that_fit",
 ]

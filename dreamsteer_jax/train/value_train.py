@@ -112,7 +112,8 @@ def value_pairs(
         p = int(rng.integers(0, n - gap))
         i_idx[e], j_idx[e], weight[e] = steps[p], steps[p + gap], 1.0
     rows = np.arange(b)
-    if reconstruct is not None and (cfg.recon_fraction > 0 or cfg.decoding_pair_fraction > 0):
+    use_reconstruct = reconstruct is not None and (cfg.recon_fraction > 0 or cfg.decoding_pair_fraction > 0)
+    if use_reconstruct:
         u = rng.random(b)
         both = u < cfg.recon_fraction / 2
         next_only = ~both & (u < cfg.recon_fraction)
@@ -121,7 +122,7 @@ def value_pairs(
             j_idx = np.where(same, i_idx, j_idx)
             both, next_only = both & ~same, next_only | same
     prev, nxt = frames[rows, i_idx], frames[rows, j_idx]
-    if reconstruct is not None and (cfg.recon_fraction > 0 or cfg.decoding_pair_fraction > 0):
+    if use_reconstruct:
         prev = np.where(both[:, None, None, None], _apply_reconstruct(reconstruct, prev), prev)
         nxt = np.where((both | next_only)[:, None, None, None], _apply_reconstruct(reconstruct, nxt), nxt)
     gain = progress[rows, j_idx] - progress[rows, i_idx]
