@@ -274,8 +274,8 @@ def test_time_limit_stops_early_saves_and_resumes(tmp_path):
 
 
 def test_restored_state_is_uncommitted_like_a_fresh_one(tmp_path):
-    """Orbax hands back device-committed arrays; the trainer's fresh state is uncommitted. Restored
-    leaves must match, or every jitted update compiles again after a resume (a new argument mapping)."""
+    """Orbax hands back device-committed arrays. Restored leaves must match an uncommitted template,
+    or every jitted function fed them compiles again (a new argument mapping)."""
     state = {"w": jnp.arange(6.0).reshape(2, 3), "step": jnp.zeros((), jnp.int32), "key": jax.random.key(0)}
     manager = checkpoint.make_manager(str(tmp_path / "ckpt"), 2)
     checkpoint.save_state(manager, 3, state)
@@ -289,6 +289,40 @@ def test_restored_state_is_uncommitted_like_a_fresh_one(tmp_path):
     f(state)
     f(restored)
     assert f._cache_size() == 1
+
+
+def test_each_objective_lowers_once_per_run_and_per_resume(tmp_path):
+    """An update first called with uncommitted arrays lowers and compiles a second time at step two,
+    when its own committed outputs come back (a whole extra compile, which a time-limited run also
+    timed as training steps). Counted on lowering, which a persistent compilation cache does not skip."""
+    from jax._src import dispatch
+
+    lowered = []
+
+    def listen(event, duration, **kw):
+        if event == dispatch.JAXPR_TO_MLIR_MODULE_EVENT and "update" in str(kw.get("fun_name", "")):
+            lowered.append(kw["fun_name"])
+
+    losses = {"mse": mse, "noisy": noisy_mse}
+    sched = lambda s: "mse" if s % 3 else "noisy"  # noqa: E731
+    cfg = dataclasses.replace(CFG, steps=12, ckpt_every=6)
+    # batches already on the device (as a loader that puts them there hands them over) make the
+    # update's outputs committed
+    def committed_batch(step):
+        b = get_batch(step)
+        return {**b, "x": jax.device_put(b["x"], jax.devices()[0]), "y": jax.device_put(b["y"], jax.devices()[0])}
+
+    jax.monitoring.register_event_duration_secs_listener(listen)
+    try:
+        fit(Tiny(nnx.Rngs(0)), losses, sched, committed_batch, dataclasses.replace(cfg, steps=6), str(tmp_path),
+            progress=False)
+        assert len(lowered) == 2, lowered  # one per objective
+        lowered.clear()
+        _, hist = fit(Tiny(nnx.Rngs(0)), losses, sched, committed_batch, cfg, str(tmp_path), progress=False)
+        assert hist[0]["step"] > 6  # resumed from the checkpoint at step 6
+        assert len(lowered) == 2, lowered
+    finally:
+        jax.monitoring.unregister_event_duration_listener(listen)
 
 
 def test_ema_tracks_params_and_resumes(tmp_path):

@@ -68,10 +68,10 @@ def _from_storable(stored, template):
 
 
 def _match_commitment(stored, template):
-    """Orbax returns arrays committed to a device. Where the template's array is uncommitted (the
-    trainer's own state, made with ``jnp.array``), a committed one changes the argument mapping of
-    every jitted update, which then compiles again after a resume; give such leaves fresh
-    uncommitted buffers (one host round trip at restore). Sharded templates keep orbax's arrays."""
+    """Orbax returns arrays committed to a device. Where the template's array is uncommitted, a
+    committed one changes the argument mapping of every jitted function fed the restored state,
+    which then compiles again; give such leaves fresh uncommitted buffers (one host round trip at
+    restore). Committed and sharded templates (``trainer.fit``'s state) keep orbax's arrays."""
     return jax.tree.map(
         lambda s, t: jnp.asarray(np.asarray(s)) if isinstance(t, jax.Array) and not t.committed else s, stored, template)
 

@@ -32,6 +32,7 @@ import dataclasses
 import json
 import logging
 import os
+import sys
 import time
 from collections.abc import Callable, Mapping
 from typing import Any
@@ -389,12 +390,13 @@ def fit(
     names = sorted(losses)
     state = TrainState(step=jnp.zeros((), jnp.int32), params=params, opt_state=tx.init(params), rest=rest,
                        ema=jax.tree.map(jnp.copy, params) if cfg.ema_decay > 0 else None)
-    state_sharding = None
-    if mesh is not None:
-        state_sharding = jax.tree.map(lambda _: shd.replicated(mesh), state)
-        state = jax.device_put(state, state_sharding)
-    else:
-        state = jax.tree.map(jnp.array, state)  # own buffers: donation must not eat the module's
+    # Everything the update reads back is committed to its device(s) from step one. An update first
+    # called with uncommitted arrays compiles a second time at step two, when its own (committed)
+    # outputs come back: a whole extra compile, timed as a training step by the rate estimate.
+    placement = jax.devices()[0] if mesh is None else shd.replicated(mesh)
+    state_sharding = None if mesh is None else jax.tree.map(lambda _: placement, state)
+    # own buffers (jnp.array copies): donation must not eat the module's
+    state = jax.device_put(jax.tree.map(jnp.array, state), placement)
 
     manager = None
     start = 0
@@ -404,6 +406,7 @@ def fit(
         restored = ckpt.restore_latest(manager, state)
         if restored is not None:
             start, state = restored
+            state = jax.device_put(state, placement)
             log.info("resumed from step %d of %s", start, out_dir)
             if start > cfg.steps:
                 raise ValueError(
@@ -428,9 +431,8 @@ def fit(
     sync_each_step = mesh is not None and mesh.size > 1 and mesh.devices.flat[0].platform == "cpu"
     base_key = jax.random.key(cfg.seed)
     logger = MetricsLogger(out_dir, start)
-    health = init_health(len(names), int(logger.last_row.get("nonfinite_total", 0)) if start else 0)
-    if mesh is not None:
-        health = jax.device_put(health, shd.replicated(mesh))
+    health = jax.device_put(init_health(len(names), int(logger.last_row.get("nonfinite_total", 0)) if start else 0),
+                            placement)
     history: list[dict] = []
     bar = tqdm(total=cfg.steps, initial=start, disable=not progress, dynamic_ncols=True)
     t_last, n_since = time.perf_counter(), 0
@@ -478,8 +480,10 @@ def fit(
                     reserve = (t_timed - t_begin) * (len(updates) - len(compiled))
                     fit_end = steps_that_fit(done, cfg.steps, rate, deadline - now - reserve)
                     if fit_end < cfg.steps:
-                        print(f"fit: at {rate:.1f} steps/s the time limit allows about "
-                              f"{fit_end} of {cfg.steps} steps; the schedule now ends there", flush=True)
+                        # bar.write, not print: a print lands on the bar's line, which log filters drop
+                        bar.write(f"fit: at {rate:.1f} steps/s the time limit allows about "
+                                  f"{fit_end} of {cfg.steps} steps; the schedule now ends there")
+                        sys.stdout.flush()
                         end = fit_end
                         bar.total = end
             out_of_time = deadline is not None and time.perf_counter() > deadline
@@ -497,8 +501,8 @@ def fit(
             if manager is not None and (done % cfg.ckpt_every == 0 or done == end or out_of_time):
                 ckpt.save_state(manager, done, state)
             if out_of_time:
-                print(f"fit: time limit {cfg.time_limit_s:.0f} s reached, stopped after step {done} of {end}",
-                      flush=True)
+                bar.write(f"fit: time limit {cfg.time_limit_s:.0f} s reached, stopped after step {done} of {end}")
+                sys.stdout.flush()
                 break
             step = done
     finally:
