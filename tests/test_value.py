@@ -136,6 +136,31 @@ def test_decoding_pairs_are_a_frame_and_its_reconstruction_at_label_zero():
         dataclasses.replace(CFG, decoding_pair_fraction=-0.1)
 
 
+def test_mismatch_pairs_keep_their_frames_and_name_another_object_at_label_zero():
+    raw = VT.fake_batch(64, 12, seed=6)
+    cfg = dataclasses.replace(CFG, mismatch_pair_fraction=0.5)
+    pairs = VT.value_pairs(raw, TOK, cfg, np.random.default_rng(1))
+    plain = VT.value_pairs(raw, TOK, dataclasses.replace(cfg, mismatch_pair_fraction=0.0), np.random.default_rng(1))
+    for k in ("image_prev", "image_next", "weight"):  # the swap draws last: same frames as without it
+        np.testing.assert_array_equal(pairs[k], plain[k])
+    swapped = (pairs["tokens"] != plain["tokens"]).any(axis=1)
+    assert 0.3 < swapped[plain["weight"] > 0].mean() < 0.7 and not swapped[plain["weight"] == 0].any()
+    assert (pairs["label"][swapped] == 0).all() and (pairs["gain"][swapped] == 0).all()
+    np.testing.assert_array_equal(pairs["label"][~swapped], plain["label"][~swapped])
+    assert (plain["label"][swapped] != 0).any()  # some swapped pairs did show progress on their own object
+
+    names = ["Pick up the red cube and place it into the bowl.", "Pick up the red cube and place it into the box.",
+             "Pick up the blue cube and place it into the bowl."]
+    out, was = VT._mismatch_instructions(names, np.ones(3, bool), np.random.default_rng(0))
+    assert list(was) == [True, True, True]
+    assert out[0] == out[1] == names[2]  # never the same object with another receptacle
+    assert out[2] in names[:2]
+    with pytest.raises(ValueError, match="expected the template"):
+        VT._mismatch_instructions(["grab the cube"], np.ones(1, bool), np.random.default_rng(0))
+    with pytest.raises(ValueError, match="ValueConfig.mismatch_pair_fraction"):
+        dataclasses.replace(CFG, mismatch_pair_fraction=1.5)
+
+
 def test_pairwise_ranking_accuracy():
     gains = np.array([0.0, 0.1, 0.2, 0.3])
     groups = np.zeros(4)

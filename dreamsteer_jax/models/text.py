@@ -101,6 +101,18 @@ def format_instruction(obj: str, receptacle: str) -> str:
     return TEMPLATE.format(object=obj, receptacle=receptacle)
 
 
+_TEMPLATE_RE = re.compile(re.escape(TEMPLATE).replace(r"\{object\}", "(?P<object>.+?)")
+                          .replace(r"\{receptacle\}", "(?P<receptacle>.+?)") + "$")
+
+
+def instruction_object(instruction: str) -> str:
+    """The object a ``format_instruction`` text names; ValueError for any other text."""
+    m = _TEMPLATE_RE.match(instruction)
+    if m is None:
+        raise ValueError(f"instruction {instruction!r}: expected the template {TEMPLATE!r}")
+    return m.group("object")
+
+
 @dataclasses.dataclass(frozen=True)
 class TextConfig:
     """Tokenizer and text-encoder sizes. ``vocab_size`` bounds the tokenizer's vocabulary."""

@@ -68,6 +68,11 @@ class ValueConfig:
     # label 0: decoding is not progress (the shipped critic scores a frame's reconstruction +0.14
     # above the frame, results/cpu/candidate_actions, so the smoothing of imagined clips reads as progress)
     decoding_pair_fraction: float = 0.0
+    # share of pairs whose instruction is swapped for another window's that names a different object,
+    # label 0: reaching for or lifting one object is no progress on an instruction naming another (the
+    # critic trained without them steers toward distractors: results/instruction_following.md,
+    # oracle_world contact 11 % vs the unsteered policy's 18 %)
+    mismatch_pair_fraction: float = 0.0
 
     def __post_init__(self):
         for name in ("image_size", "feature_dim", "hidden", "max_gap"):
@@ -77,7 +82,7 @@ class ValueConfig:
             raise ValueError(f"ValueConfig.view_index: expected >= 0, got {self.view_index}")
         if not self.label_scale > 0:
             raise ValueError(f"ValueConfig.label_scale: expected > 0, got {self.label_scale}")
-        for name in ("long_gap_prob", "recon_fraction", "decoding_pair_fraction"):
+        for name in ("long_gap_prob", "recon_fraction", "decoding_pair_fraction", "mismatch_pair_fraction"):
             if not 0.0 <= getattr(self, name) <= 1.0:
                 raise ValueError(f"ValueConfig.{name}: expected in [0, 1], got {getattr(self, name)}")
         if len(self.enc_channels) != len(self.enc_strides):

@@ -23,9 +23,9 @@ import dataclasses
 import jax.numpy as jnp
 from jaxtyping import Array, Bool, Float
 
+from dreamsteer_jax.models.text import format_instruction
 from dreamsteer_jax.sim.catalogue import Catalogue, ObjectSpec, ReceptacleSpec, load_catalogue, procedural_objects
 
-INSTRUCTION = "Pick up the {object} and place it into the {receptacle}."
 RECEPTACLES = ("brown_box", "black_bowl")
 
 # The paper's instruction-following scenes: target -> (distractors, receptacle).
@@ -79,8 +79,7 @@ class TaskSpec:
         return tuple(reps), tuple(slot_of)
 
     def instruction(self, obj: int, receptacle: int) -> str:
-        return INSTRUCTION.format(object=self.objects[obj].display_name,
-                                  receptacle=self.receptacles[receptacle].display_name)
+        return format_instruction(self.objects[obj].display_name, self.receptacles[receptacle].display_name)
 
     def validate(self) -> None:
         """Names exist; in every scene no two placeable objects need the same slot."""

@@ -17,6 +17,10 @@ in the later frame only (the deployment case j = 1: a real o_t next to an imagin
 ``decoding_pair_fraction`` more of them pair a frame with its own reconstruction, label 0, so
 that decoding itself does not read as progress.
 
+Mismatched instructions: a ``mismatch_pair_fraction`` share of the pairs keeps its frames but takes
+the instruction of another window of the batch that names a different object, label 0, so that
+the critic reads the instruction (which object) and not only the motion.
+
 ``tokenizer_reconstruct(vision, vision_params, V)`` builds that function from the frozen visual
 tokenizer (``models.vision.VisualTokenizer`` protocol).
 
@@ -126,14 +130,33 @@ def value_pairs(
         prev = np.where(both[:, None, None, None], _apply_reconstruct(reconstruct, prev), prev)
         nxt = np.where((both | next_only)[:, None, None, None], _apply_reconstruct(reconstruct, nxt), nxt)
     gain = progress[rows, j_idx] - progress[rows, i_idx]
+    instructions = list(raw["instruction"])
+    if cfg.mismatch_pair_fraction > 0:  # drawn only when on: other configs keep their pairs
+        instructions, mismatched = _mismatch_instructions(instructions, (rng.random(b) < cfg.mismatch_pair_fraction)
+                                                          & (weight > 0), rng)
+        gain = np.where(mismatched, 0.0, gain)
     return dict(
         image_prev=prev,
         image_next=nxt,
-        tokens=tokenizer.encode_batch(list(raw["instruction"]))[0],
+        tokens=tokenizer.encode_batch(instructions)[0],
         label=np.clip(cfg.label_scale * gain, -1.0, 1.0).astype(np.float32),
         gain=gain.astype(np.float32),
         weight=weight,
     )
+
+
+def _mismatch_instructions(instructions: list[str], chosen: np.ndarray, rng: np.random.Generator
+                           ) -> tuple[list[str], np.ndarray]:
+    """For each chosen window, the instruction of a random other window of the batch naming a
+    different object (``models.text.instruction_object``); windows without one keep theirs.
+    Returns (instructions, bool[B] which were swapped)."""
+    objects = np.array([text_lib.instruction_object(s) for s in instructions], dtype=object)
+    out, swapped = list(instructions), np.zeros(len(instructions), bool)
+    for e in np.flatnonzero(chosen):
+        others = np.flatnonzero(objects != objects[e])
+        if others.size:
+            out[e], swapped[e] = instructions[int(rng.choice(others))], True
+    return out, swapped
 
 
 def value_loss(model: ValueModel, batch: Mapping[str, jax.Array], rng: jax.Array) -> tuple[jax.Array, dict]:
