@@ -386,3 +386,34 @@ def test_score_horizon_runs_on_the_tiny_preset(tmp_path):
             assert by[frames, "consecutive", 1, "policy_samples"]["primitive_rate"] == 0.0
     s = data["summary"]
     assert s["random"] <= s["best"] and s["best_policy_sample"] <= s["best"] and s["states"] == 2
+
+
+def test_instruction_contrast_names_other_objects_and_scores_every_clip(tmp_path):
+    """Each clip is scored under its own instruction and those naming its scene's distractors (or,
+    outside the instruction-following scenes, the task's other objects); with a random critic the
+    figures exist and accuracy is a share of the scored clips."""
+    from dreamsteer_jax.bundle import save_random_bundle
+    from dreamsteer_jax.models.text import parse_instruction
+    from dreamsteer_jax.sim.tasks import IF_SCENES, get_task
+
+    ic = load_script("experiments/instruction_contrast.py")
+    task = get_task("instruction_following")
+    own = task.instruction(task.object_names.index("apple"), task.receptacle_names.index("brown_box"))
+    alts = ic.other_instructions(own, task)
+    assert [parse_instruction(a) for a in alts] == [(task.objects[task.object_names.index(d)].display_name, "brown box")
+                                                    for d in IF_SCENES["apple"][0]]
+    world = get_task("world_train")
+    others = ic.other_instructions(world.instruction(1, 1), world)
+    assert sorted(parse_instruction(a)[0] for a in others) == sorted(
+        o.display_name for i, o in enumerate(world.objects) if i != 1)
+    assert ic.clip_starts(np.array([[1, 1, 1, 1, 1, 0], [1, 1, 0, 0, 0, 0]], bool), 2, 1) == [(0, 0), (0, 1), (0, 2)]
+
+    save_random_bundle(tmp_path / "bundle", "tiny")
+    args = ic.Args(checkpoints=str(tmp_path / "bundle"), preset="tiny", episodes=2, horizon=2, stride=2,
+                   min_gain=-1.0, results=str(tmp_path))
+    ic.main(args)
+    out = json.loads((tmp_path / "instruction_contrast.json").read_text())
+    total = out["rows"][-1]
+    assert total["scene"] == "all" and total["clips"] == sum(r["clips"] for r in out["rows"][:-1]) > 0
+    assert 0.0 <= out["summary"]["instruction_accuracy"] <= 1.0 and out["summary"]["chance_accuracy"] == 0.25
+    assert out["meta"]["bundle"]

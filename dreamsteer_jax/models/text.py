@@ -105,12 +105,12 @@ _TEMPLATE_RE = re.compile(re.escape(TEMPLATE).replace(r"\{object\}", "(?P<object
                           .replace(r"\{receptacle\}", "(?P<receptacle>.+?)") + "$")
 
 
-def instruction_object(instruction: str) -> str:
-    """The object a ``format_instruction`` text names; ValueError for any other text."""
+def parse_instruction(instruction: str) -> tuple[str, str]:
+    """(object, receptacle) of a ``format_instruction`` text; ValueError for any other text."""
     m = _TEMPLATE_RE.match(instruction)
     if m is None:
         raise ValueError(f"instruction {instruction!r}: expected the template {TEMPLATE!r}")
-    return m.group("object")
+    return m.group("object"), m.group("receptacle")
 
 
 @dataclasses.dataclass(frozen=True)

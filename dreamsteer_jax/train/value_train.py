@@ -148,9 +148,9 @@ def value_pairs(
 def _mismatch_instructions(instructions: list[str], chosen: np.ndarray, rng: np.random.Generator
                            ) -> tuple[list[str], np.ndarray]:
     """For each chosen window, the instruction of a random other window of the batch naming a
-    different object (``models.text.instruction_object``); windows without one keep theirs.
+    different object (``models.text.parse_instruction``); windows without one keep theirs.
     Returns (instructions, bool[B] which were swapped)."""
-    objects = np.array([text_lib.instruction_object(s) for s in instructions], dtype=object)
+    objects = np.array([text_lib.parse_instruction(s)[0] for s in instructions], dtype=object)
     out, swapped = list(instructions), np.zeros(len(instructions), bool)
     for e in np.flatnonzero(chosen):
         others = np.flatnonzero(objects != objects[e])

@@ -1,0 +1,130 @@
+"""Does the value model read WHICH object the instruction names? Scores true clips of the scripted
+expert under the episode's own instruction and under instructions naming other objects: in the
+paper's four instruction-following scenes (``--task instruction_following``, the default) the
+scene's three distractors; in ``--task world_train`` (the objects the critic is trained on) the
+task's other objects.
+
+    python experiments/instruction_contrast.py --episodes 32            # generates the episodes
+    python experiments/instruction_contrast.py --data DIR --checkpoints runs/sim_bundle
+
+Table 3 asks exactly this of the critic: with true rollouts (``oracle_world``) the shipped one
+reaches the named object less often than the unsteered policy. Metrics over the clips in which
+the expert makes progress on its target (gain > ``min_gain``): ``instruction_accuracy``, the share
+whose own instruction scores above every other one (chance: one over their number), and
+``instruction_gap``, own score minus the mean other score. Writes
+``results/instruction_contrast.{json,md}`` (one row per target object, one ``all`` row).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import tempfile
+import time
+
+import tyro
+
+
+@dataclasses.dataclass(frozen=True)
+class Args:
+    checkpoints: str | None = None  # bundle folder; default: the one shipped for the preset
+    preset: str = "sim"
+    task: str = "instruction_following"  # or world_train
+    data: str | None = None  # expert episodes of --task; default: generate --episodes of them
+    episodes: int = 32
+    horizon: int = 10  # frames after the first of each clip (the steering horizon H)
+    stride: int = 5  # control steps between the starts of an episode's clips
+    min_gain: float = 0.05  # clips with at least this true progress gain are scored
+    batch: int = 64  # clips scored per compiled call
+    seed: int = 0
+    results: str = "results"
+
+
+def other_instructions(instruction: str, task) -> list[str]:
+    """Instructions with the receptacle of ``instruction`` naming other objects: for the target of
+    an instruction-following scene its three distractors (``sim.tasks.IF_SCENES`` order), else
+    every other object of ``task``."""
+    from dreamsteer_jax.models.text import format_instruction, parse_instruction
+    from dreamsteer_jax.sim.tasks import IF_SCENES
+
+    named, rec = parse_instruction(instruction)
+    by_display = {o.display_name: o.name for o in task.objects}
+    display = {o.name: o.display_name for o in task.objects}
+    target = by_display[named]
+    others = IF_SCENES[target][0] if target in IF_SCENES else [n for n in display if n != target]
+    return [format_instruction(display[d], rec) for d in others]
+
+
+def clip_starts(valid, horizon: int, stride: int) -> list[tuple[int, int]]:
+    """(episode, t) of every clip t..t+horizon of valid steps, t a multiple of ``stride``."""
+    import numpy as np
+
+    out = []
+    for e in range(valid.shape[0]):
+        n = int(np.asarray(valid[e]).sum())
+        out += [(e, t) for t in range(0, n - horizon, stride)]
+    return out
+
+
+def main(args: Args) -> None:
+    import jax
+    import jax.numpy as jnp
+    import numpy as np
+
+    from dreamsteer_jax.bundle import fingerprint, load_bundle
+    from dreamsteer_jax.data.generate import generate_dataset
+    from dreamsteer_jax.data.shards import load_shard, read_manifest
+    from dreamsteer_jax.eval.report import run_meta, write_results
+    from dreamsteer_jax.models import text as text_lib
+    from dreamsteer_jax.sim.tasks import get_task
+    from dreamsteer_jax.steer.pipeline import score_frames
+
+    t0 = time.time()
+    cfg, system, params = load_bundle(args.checkpoints, args.preset)
+    task = get_task(args.task)
+    data = args.data
+    if data is None:
+        data = tempfile.mkdtemp(prefix="instruction_contrast_")
+        generate_dataset("expert", args.task, args.episodes, data, preset=args.preset, seed=args.seed,
+                         batch=min(args.episodes, 64))
+    view, h = cfg.steer.score_view, args.horizon
+    tok = text_lib.Tokenizer.from_config(cfg.policy.text)
+    score = jax.jit(jax.vmap(lambda clip, t: score_frames(system, params, clip[0], clip[1:], t)))
+
+    own, alt, gains, scenes = [], [], [], []
+    for shard in read_manifest(data)["shards"]:
+        arrays, meta = load_shard(data, shard["name"])
+        starts = [(e, t) for e, t in clip_starts(arrays["valid"], h, args.stride)
+                  if arrays["progress"][e, t + h] - arrays["progress"][e, t] >= args.min_gain]
+        for i in range(0, len(starts), args.batch):
+            part = starts[i:i + args.batch]
+            clips = jnp.asarray(np.stack([arrays["images"][e, t:t + h + 1, view] for e, t in part]))
+            texts = [[meta[e]["instruction"], *other_instructions(meta[e]["instruction"], task)] for e, _ in part]
+            scores = np.stack([np.asarray(score(clips, jnp.asarray(np.stack([tok.encode(tx[k])[0] for tx in texts]))))
+                               for k in range(len(texts[0]))], axis=1)  # [N, 1 + others]: own first
+            own.append(scores[:, 0])
+            alt.append(scores[:, 1:])
+            gains += [float(arrays["progress"][e, t + h] - arrays["progress"][e, t]) for e, t in part]
+            scenes += [text_lib.parse_instruction(meta[e]["instruction"])[0] for e, _ in part]
+    if not own:
+        raise ValueError(f"no clip of {h + 1} valid steps gains >= {args.min_gain} progress in {data}")
+    own, alt, scenes = np.concatenate(own), np.concatenate(alt), np.asarray(scenes)
+
+    def row(name: str, m) -> dict:
+        return {"scene": str(name), "clips": int(m.sum()), "own_score": float(own[m].mean()),
+                "distractor_score": float(alt[m].mean()),
+                "instruction_gap": float((own[m] - alt[m].mean(axis=1)).mean()),
+                "instruction_accuracy": float((own[m] > alt[m].max(axis=1)).mean()),
+                "chance_accuracy": 1.0 / (1 + alt.shape[1])}
+
+    rows = [row(s, scenes == s) for s in dict.fromkeys(scenes)] + [row("all", np.ones(len(own), bool))]
+    for r in rows:
+        print(r, flush=True)
+    summary = {k: rows[-1][k] for k in ("instruction_accuracy", "chance_accuracy", "instruction_gap", "clips")}
+    summary.update(task=args.task, mean_true_gain=float(np.mean(gains)))
+    meta_out = run_meta("instruction_contrast", args.preset, args.seed, time.time() - t0,
+                        config=dataclasses.asdict(args), bundle=fingerprint(args.checkpoints, args.preset))
+    write_results("instruction_contrast", rows, summary, meta_out, args.results)
+
+
+if __name__ == "__main__":
+    main(tyro.cli(Args))
