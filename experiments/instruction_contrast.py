@@ -97,10 +97,11 @@ def main(args: Args) -> None:
                   if arrays["progress"][e, t + h] - arrays["progress"][e, t] >= args.min_gain]
         for i in range(0, len(starts), args.batch):
             part = starts[i:i + args.batch]
-            clips = jnp.asarray(np.stack([arrays["images"][e, t:t + h + 1, view] for e, t in part]))
-            texts = [[meta[e]["instruction"], *other_instructions(meta[e]["instruction"], task)] for e, _ in part]
+            padded = part + part[-1:] * (args.batch - len(part))  # one batch shape: one compile
+            clips = jnp.asarray(np.stack([arrays["images"][e, t:t + h + 1, view] for e, t in padded]))
+            texts = [[meta[e]["instruction"], *other_instructions(meta[e]["instruction"], task)] for e, _ in padded]
             scores = np.stack([np.asarray(score(clips, jnp.asarray(np.stack([tok.encode(tx[k])[0] for tx in texts]))))
-                               for k in range(len(texts[0]))], axis=1)  # [N, 1 + others]: own first
+                               for k in range(len(texts[0]))], axis=1)[:len(part)]  # [N, 1 + others]: own first
             own.append(scores[:, 0])
             alt.append(scores[:, 1:])
             gains += [float(arrays["progress"][e, t + h] - arrays["progress"][e, t]) for e, t in part]
