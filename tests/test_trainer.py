@@ -402,6 +402,24 @@ def test_time_limit_fits_the_schedule():
     assert plain[-1]["lr"] > 0.6 * cfg.lr
 
 
+def test_time_limit_fit_is_checked_again_after_a_slow_start():
+    """One slow step in the first rate window (a cold data cache, a compile the trainer cannot see)
+    makes the first fit far too short; the check halfway to that end, at the rate since, restores
+    the whole schedule, which then fits the time limit easily."""
+    import time as time_lib
+
+    def slow_once(step):
+        if step == 3:
+            time_lib.sleep(2.0)
+        return get_batch(step)
+
+    cfg = TrainConfig(steps=300, batch_size=8, lr=1e-2, warmup_steps=5, log_every=50, ckpt_every=1000,
+                      time_limit_s=10.0)
+    _, history = fit(Tiny(nnx.Rngs(0)), {"mse": mse}, lambda s: "mse", slow_once, cfg, None, progress=False)
+    assert history[-1]["step"] == cfg.steps
+    assert history[-1]["lr"] < 0.1 * cfg.lr  # the schedule ran to its end: annealed
+
+
 def test_time_limit_rate_leaves_out_a_new_objectives_compile():
     """A curriculum that switches objective inside the rate window (a warm start past the
     teacher-forcing phase) compiles the new objective there; that compile must not be read as

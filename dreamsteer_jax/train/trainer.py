@@ -83,7 +83,8 @@ class TrainConfig:
     # With a time limit: after a few timed steps, if the measured rate cannot reach ``steps`` in
     # time, end the run (and the cosine decay) at the step count that fits, so a cut run still
     # finishes annealed instead of stopping at a high lr (the schedule's end is an input of the
-    # compiled update, so this costs no recompile).
+    # compiled update, so this costs no recompile). The fit is checked again twice, halfway to the
+    # end each time, at the rate since the last check, so one slow start does not cut the run short.
     # Resuming such a run later continues toward ``steps`` on the full schedule (the lr rises again).
     fit_schedule_to_time_limit: bool = True
     nonfinite: str = "off"  # NaN/inf updates: "off" (apply, count), "skip" (drop, count), "raise"
@@ -421,12 +422,14 @@ def fit(
         )
         for name, fn in losses.items()
     }
-    end = cfg.steps  # the step the run (and its schedule) ends at; shrinks to fit a time limit
-    # Timed steps for the rate estimate: from the end of the first (compiling) step. A step whose
-    # objective runs for the first time (a curriculum switching objectives inside the window, e.g.
-    # a warm start past the teacher-forcing phase) compiles; its time is left out of the rate.
+    end = cfg.steps  # the step the run (and its schedule) ends at; fitted to a time limit
+    # The rate estimate times the steps since the last fit check, the first from the end of the
+    # first (compiling) step. A step whose objective runs for the first time (a curriculum switching
+    # objectives, e.g. a warm start past the teacher-forcing phase) compiles; its time is left out.
     rate_steps = max(5, min(50, (cfg.steps - start) // 20))
-    t_timed, t_compiling, n_compiling, compiled = None, 0.0, 0, set()
+    fitting = cfg.time_limit_s is not None and cfg.fit_schedule_to_time_limit
+    next_check, checks_left = start + 1 + rate_steps, 3
+    t_mark, done_mark, t_first_step, t_compiling, n_compiling, compiled = None, start + 1, 0.0, 0.0, 0, set()
     # Multi-device CPU collectives abort with a rendezvous timeout if dispatch runs far ahead.
     sync_each_step = mesh is not None and mesh.size > 1 and mesh.devices.flat[0].platform == "cpu"
     base_key = jax.random.key(cfg.seed)
@@ -449,7 +452,7 @@ def fit(
             if step == start:
                 _check_batch(raw, step)
             batch = shd.shard_batch(raw, mesh)
-            timing = t_timed is not None and step < start + 1 + rate_steps  # inside the rate window
+            timing = fitting and t_mark is not None and checks_left > 0  # a rate is being timed
             first_call = name not in compiled
             if timing and first_call:
                 jax.block_until_ready(state)
@@ -468,24 +471,27 @@ def fit(
             window.append(metrics)
             n_since += 1
             done = step + 1
-            if deadline is not None and cfg.fit_schedule_to_time_limit and end == cfg.steps:
-                if done == start + 1:
-                    metrics["loss"].block_until_ready()
-                    t_timed = time.perf_counter()
-                elif done == start + 1 + rate_steps:
-                    metrics["loss"].block_until_ready()
-                    now = time.perf_counter()
-                    rate = max(rate_steps - n_compiling, 1) / max(now - t_timed - t_compiling, 1e-6)
-                    # leave room for compiling each objective not run yet (about as long as step one took)
-                    reserve = (t_timed - t_begin) * (len(updates) - len(compiled))
-                    fit_end = steps_that_fit(done, cfg.steps, rate, deadline - now - reserve)
-                    if fit_end < cfg.steps:
-                        # bar.write, not print: a print lands on the bar's line, which log filters drop
-                        bar.write(f"fit: at {rate:.1f} steps/s the time limit allows about "
-                                  f"{fit_end} of {cfg.steps} steps; the schedule now ends there")
-                        sys.stdout.flush()
-                        end = fit_end
-                        bar.total = end
+            if fitting and done == start + 1:
+                metrics["loss"].block_until_ready()
+                t_mark = time.perf_counter()
+                t_first_step = t_mark - t_begin
+            elif fitting and checks_left > 0 and done == next_check:
+                metrics["loss"].block_until_ready()
+                now = time.perf_counter()
+                rate = max(done - done_mark - n_compiling, 1) / max(now - t_mark - t_compiling, 1e-6)
+                # leave room for compiling each objective not run yet (about as long as step one took)
+                reserve = t_first_step * (len(updates) - len(compiled))
+                fit_end = steps_that_fit(done, cfg.steps, rate, deadline - now - reserve)
+                if fit_end != end:
+                    # bar.write, not print: a print lands on the bar's line, which log filters drop
+                    bar.write(f"fit: at {rate:.1f} steps/s the time limit allows about "
+                              f"{fit_end} of {cfg.steps} steps; the schedule now ends there (was {end})")
+                    sys.stdout.flush()
+                    end = fit_end
+                    bar.total = end
+                checks_left -= 1
+                next_check = done + max(rate_steps, (end - done) // 2)
+                t_mark, done_mark, t_compiling, n_compiling = now, done, 0.0, 0
             out_of_time = deadline is not None and time.perf_counter() > deadline
             if done % cfg.log_every == 0 or done == end or out_of_time:
                 host = {k: float(v) for k, v in jax.device_get(metrics).items()}
