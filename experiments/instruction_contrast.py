@@ -81,9 +81,10 @@ def main(args: Args) -> None:
     t0 = time.time()
     cfg, system, params = load_bundle(args.checkpoints, args.preset)
     task = get_task(args.task)
-    data = args.data
-    if data is None:
-        data = tempfile.mkdtemp(prefix="instruction_contrast_")
+    data, generated = args.data, None
+    if data is None:  # generated episodes are removed once scored
+        generated = tempfile.TemporaryDirectory(prefix="instruction_contrast_")
+        data = generated.name
         generate_dataset("expert", args.task, args.episodes, data, preset=args.preset, seed=args.seed,
                          batch=min(args.episodes, 64))
     view, h = cfg.steer.score_view, args.horizon
@@ -100,12 +101,14 @@ def main(args: Args) -> None:
             padded = part + part[-1:] * (args.batch - len(part))  # one batch shape: one compile
             clips = jnp.asarray(np.stack([arrays["images"][e, t:t + h + 1, view] for e, t in padded]))
             texts = [[meta[e]["instruction"], *other_instructions(meta[e]["instruction"], task)] for e, _ in padded]
-            scores = np.stack([np.asarray(score(clips, jnp.asarray(np.stack([tok.encode(tx[k])[0] for tx in texts]))))
+            scores = np.stack([np.asarray(score(clips, jnp.asarray(tok.encode_batch([tx[k] for tx in texts])[0])))
                                for k in range(len(texts[0]))], axis=1)[:len(part)]  # [N, 1 + others]: own first
             own.append(scores[:, 0])
             alt.append(scores[:, 1:])
             gains += [float(arrays["progress"][e, t + h] - arrays["progress"][e, t]) for e, t in part]
             scenes += [text_lib.parse_instruction(meta[e]["instruction"])[0] for e, _ in part]
+    if generated is not None:
+        generated.cleanup()
     if not own:
         raise ValueError(f"no clip of {h + 1} valid steps gains >= {args.min_gain} progress in {data}")
     own, alt, scenes = np.concatenate(own), np.concatenate(alt), np.asarray(scenes)

@@ -406,8 +406,7 @@ def fit(
         manager = ckpt.make_manager(os.path.join(out_dir, "checkpoints"), cfg.keep_checkpoints)
         restored = ckpt.restore_latest(manager, state)
         if restored is not None:
-            start, state = restored
-            state = jax.device_put(state, placement)
+            start, state = restored  # laid out like the committed template (checkpoint.restore_latest)
             log.info("resumed from step %d of %s", start, out_dir)
             if start > cfg.steps:
                 raise ValueError(
