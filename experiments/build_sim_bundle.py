@@ -1,5 +1,5 @@
-"""Builds the `sim` checkpoint bundle end to end on one GPU: data -> tokenizer -> policy -> value ->
-world model -> bundle, then a first steered-vs-unsteered check on held-out objects.
+"""Builds the `sim` checkpoint bundle end to end on one GPU: data -> tokenizer -> policy -> world
+model -> value -> bundle, then a first steered-vs-unsteered check on held-out objects.
 
     python experiments/build_sim_bundle.py --out runs/sim_bundle --results results
 
@@ -144,8 +144,10 @@ def main(args: Args) -> None:
     _copy_components(args.base, out, cfg, copied, base_manifest.get("param_dtype", "float32"))
     steps = {"tokenizer": args.tokenizer_steps, "policy": args.policy_steps, "value": args.value_steps,
              "world-model": args.world_model_steps}
-    order = tuple((c, ds) for c, ds in (("tokenizer", world), ("policy", dirs.get("policy", [])), ("value", world),
-                                         ("world-model", wm_data)) if c in args.components)
+    # the world model before the value: with value.imagined_pair_fraction > 0 the value trains on
+    # the imagination of the world model in ``out`` (trained here or copied from the base)
+    order = tuple((c, ds) for c, ds in (("tokenizer", world), ("policy", dirs.get("policy", [])),
+                                         ("world-model", wm_data), ("value", world)) if c in args.components)
     trained_steps = {}
     for i, (component, ds) in enumerate(order):
         t0 = time.time()

@@ -187,3 +187,29 @@ def test_config_errors():
         method_config("full", max_samples=0)
     with pytest.raises(ValueError, match="world_model_dtype: expected one of .*got 'float16'"):
         method_config("full", world_model_dtype="float16")
+
+
+def test_value_training_imagines_a_window_as_the_steering_step_does(system_and_params, full_step):
+    """train.value_train.world_model_imagine: the clip of a window whose first frame is the
+    observation and whose actions are a candidate's chunk is that candidate's imagined frames,
+    after the observation through the tokenizer (what the critic scores at deployment)."""
+    from dreamsteer_jax.train.value_train import world_model_imagine
+
+    system, params = system_and_params
+    cfg, steer = full_step
+    obs = _obs(3)
+    out = steer(params, obs, _tokens(), jax.random.key(2), jnp.int32(3), method("full")[1])
+    h, c = cfg.horizon, 1
+    window = {k: np.repeat(np.asarray(getattr(obs, k))[None, None], h + 2, axis=1)
+              for k in ("images", "view_mask", "joint_pos", "ee_pos", "ee_quat", "gripper_width")}
+    window["actions"] = np.zeros((1, h + 2, 7), np.float32)
+    window["actions"][0, :h] = np.asarray(out.candidates.actions[c])
+    imagine = world_model_imagine(system.vision, params.vision, params.world_model, cfg.score_view, h)
+    clip = imagine(window)
+    assert clip.shape == (1, h + 1, 32, 32, 3) and clip.dtype == np.uint8
+    current = system.vision.decode(params.vision, system.vision.encode(params.vision, obs.images))[cfg.score_view]
+    np.testing.assert_array_equal(clip[0, 0], np.asarray(jnp.clip(jnp.round(current * 255), 0, 255).astype(jnp.uint8)))
+    diff = np.abs(clip[0, 1:].astype(int) - np.asarray(out.imagined[c]).astype(int))
+    assert diff.max() <= 1 and diff.mean() < 0.01  # one rollout vs 13 batched: last-bit rounding at most
+    with pytest.raises(ValueError, match="T >= horizon \\+ 1 = 11"):
+        imagine({k: v[:, :5] for k, v in window.items()})

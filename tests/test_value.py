@@ -161,6 +161,52 @@ def test_mismatch_pairs_keep_their_frames_and_name_another_object_at_label_zero(
         dataclasses.replace(CFG, mismatch_pair_fraction=1.5)
 
 
+def _indexed_clips(horizon: int):
+    """A stand-in ``imagine`` whose clip frame k is uniformly 5 + 20 k (so a pair names its frames)."""
+    seen = []
+
+    def imagine(windows):
+        seen.append({k: v.shape for k, v in windows.items()})
+        n = windows["actions"].shape[0]
+        values = (5 + 20 * np.arange(horizon + 1)).astype(np.uint8)
+        return np.broadcast_to(values[None, :, None, None, None], (n, horizon + 1, S, S, 3)).copy()
+
+    return imagine, seen
+
+
+def test_imagined_pairs_take_the_clips_frames_and_the_windows_true_progress():
+    raw = VT.fake_batch(64, 21, seed=6)
+    cfg = dataclasses.replace(CFG, imagined_pair_fraction=0.25)
+    imagine, seen = _indexed_clips(horizon=10)
+    pairs = VT.value_pairs(raw, TOK, cfg, np.random.default_rng(1), imagine=imagine)
+    assert seen == [{k: (16, *raw[k].shape[1:]) for k in VT.IMAGINE_FIELDS}]  # round(0.25 * 64) windows
+    uniform = lambda im: (im == im[:, :1, :1, :1]).all(axis=(1, 2, 3)) & (im[:, 0, 0, 0] % 20 == 5)  # noqa: E731
+    imagined = uniform(pairs["image_prev"]) & uniform(pairs["image_next"])
+    rows = np.flatnonzero(imagined)
+    assert 1 <= rows.size <= 16
+    i, j = (pairs[k][rows, 0, 0, 0].astype(int) // 20 for k in ("image_prev", "image_next"))
+    assert ((j - i >= 1) & (j - i <= 10)).all()
+    assert raw["valid"][rows, :11].all()  # only windows with the whole clip valid
+    gain = raw["progress"][rows, j] - raw["progress"][rows, i]
+    np.testing.assert_allclose(pairs["gain"][rows], gain)
+    np.testing.assert_allclose(pairs["label"][rows], np.clip(cfg.label_scale * gain, -1, 1))
+    plain = VT.value_pairs(raw, TOK, cfg, np.random.default_rng(1))  # no imagine given: real pairs only
+    others = ~imagined
+    np.testing.assert_array_equal(pairs["image_prev"][others], plain["image_prev"][others])
+    np.testing.assert_array_equal(pairs["label"][others], plain["label"][others])
+    off = VT.value_pairs(raw, TOK, dataclasses.replace(cfg, imagined_pair_fraction=0.0), np.random.default_rng(1),
+                         imagine=imagine)
+    np.testing.assert_array_equal(off["image_next"], plain["image_next"])  # off: the same pairs, imagine unused
+    assert len(seen) == 1
+    bad = lambda w: np.zeros((w["actions"].shape[0], 11, S, S, 3), np.float32)  # noqa: E731
+    with pytest.raises(ValueError, match="imagine: expected uint8 clips"):
+        VT.value_pairs(raw, TOK, cfg, np.random.default_rng(1), imagine=bad)
+    with pytest.raises(ValueError, match="imagined_pair_fraction=0.25: needs an imagine function"):
+        VT.train_value(cfg, lambda step: raw, trainer.TrainConfig(steps=1, batch_size=64), None, progress=False)
+    with pytest.raises(ValueError, match="ValueConfig.imagined_pair_fraction"):
+        dataclasses.replace(CFG, imagined_pair_fraction=2.0)
+
+
 def test_pairwise_ranking_accuracy():
     gains = np.array([0.0, 0.1, 0.2, 0.3])
     groups = np.zeros(4)

@@ -73,6 +73,12 @@ class ValueConfig:
     # critic trained without them steers toward distractors: results/instruction_following.md,
     # oracle_world contact 11 % vs the unsteered policy's 18 %)
     mismatch_pair_fraction: float = 0.0
+    # share of the windows (with an ``imagine`` function: train.value_train.world_model_imagine)
+    # whose pair is taken from the world model's decoded imagination of the window's own actions,
+    # labelled by the window's TRUE progress: the critic then scores imagined clips as the true
+    # clips they stand for (imagined chunks that do nothing score +0.2-0.35 against a true ~0 with
+    # a critic trained on real frames only: results/wm_consistency.md, mean_score_by_source)
+    imagined_pair_fraction: float = 0.0
 
     def __post_init__(self):
         for name in ("image_size", "feature_dim", "hidden", "max_gap"):
@@ -82,7 +88,8 @@ class ValueConfig:
             raise ValueError(f"ValueConfig.view_index: expected >= 0, got {self.view_index}")
         if not self.label_scale > 0:
             raise ValueError(f"ValueConfig.label_scale: expected > 0, got {self.label_scale}")
-        for name in ("long_gap_prob", "recon_fraction", "decoding_pair_fraction", "mismatch_pair_fraction"):
+        for name in ("long_gap_prob", "recon_fraction", "decoding_pair_fraction", "mismatch_pair_fraction",
+                     "imagined_pair_fraction"):
             if not 0.0 <= getattr(self, name) <= 1.0:
                 raise ValueError(f"ValueConfig.{name}: expected in [0, 1], got {getattr(self, name)}")
         if len(self.enc_channels) != len(self.enc_strides):

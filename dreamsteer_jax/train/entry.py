@@ -11,7 +11,9 @@ Data selection follows the paper's split of responsibilities:
   tokenizer    every frame of every dataset given
   world-model  every dataset given (broad: expert + noisy_expert + play + primitives)
   policy       ``noisy_expert`` episodes only (behaviour cloning; give it policy_train data)
-  value        every dataset given, with half the pairs passed through the frozen tokenizer
+  value        every dataset given, with half the pairs passed through the frozen tokenizer (and,
+               with value.imagined_pair_fraction > 0, some taken from the world model trained
+               into ``out`` before it)
 """
 
 from __future__ import annotations
@@ -132,11 +134,30 @@ def train_component(component: str, preset: str, data: Sequence[str], out: str, 
             vision_params = _tokenizer_params(cfg, tokenizer, out)
             reconstruct = tokenizer_reconstruct(vision_lib.ConvTokenizer(cfg.vision), vision_params,
                                                 cfg.vision.num_views, cfg.value.view_index)
-            loader = WindowLoader(data, window=2 * cfg.value.max_gap + 1, batch_size=tc.batch_size, seed=seed)
+            window = max(2 * cfg.value.max_gap, cfg.steer.horizon) + 1
+            loader = WindowLoader(data, window=window, batch_size=tc.batch_size, seed=seed)
             _, history = train_value(cfg.value, batches(loader), tc, run_dir, reconstruct=reconstruct, progress=progress,
-                                     init=init)
+                                     init=init, imagine=_imagine(cfg, vision_params, out))
             _move(run_dir, "model", out, "value")
     return history
+
+
+def _imagine(cfg: Config, vision_params, out: str):
+    """The value's ``imagine`` (train.value_train.world_model_imagine) from the world model trained
+    into ``out``, when ``value.imagined_pair_fraction > 0``; else None."""
+    if cfg.value.imagined_pair_fraction <= 0:
+        return None
+    from dreamsteer_jax.bundle import load_component
+    from dreamsteer_jax.models import ModelParams
+    from dreamsteer_jax.train.value_train import world_model_imagine
+
+    if not (Path(out) / "world_model").is_dir():
+        raise FileNotFoundError(f"value.imagined_pair_fraction={cfg.value.imagined_pair_fraction}: the value trains "
+                                f"on the world model's imagination, but {out!r} has no world_model yet; train it first "
+                                f"(dreamsteer train world-model --out {out})")
+    wm = ModelParams.of(load_component(out, cfg, "world_model", _stored_dtype(out)))
+    return world_model_imagine(vision_lib.ConvTokenizer(cfg.vision), vision_params, wm, cfg.value.view_index,
+                               cfg.steer.horizon, cfg.steer.world_model_dtype)
 
 
 def _policy_scenes(cfg: Config, data: Sequence[str], seed: int, progress: bool):

@@ -24,6 +24,14 @@ the critic reads the instruction (which object) and not only the motion.
 ``tokenizer_reconstruct(vision, vision_params, V)`` builds that function from the frozen visual
 tokenizer (``models.vision.VisualTokenizer`` protocol).
 
+Imagined clips: with ``imagine(windows) -> uint8[n, H+1, h, w, 3]`` given
+(``world_model_imagine``: the world model rolled out from a window's first frame with the
+window's own actions, decoded exactly as steering decodes its candidates), an
+``imagined_pair_fraction`` share of the windows takes its pair (o_hat_i, o_hat_i+gap), gap in
+1..H, from that clip, labelled by the window's true progress at steps i and i + gap. The critic
+then learns to score what the world model draws as the real clip it stands for, which is what
+steering needs of it (method.md step 4 scores imagined frames only).
+
 Evaluation: ``spearman`` (re-exported from ``eval.metrics``), ``pairwise_ranking_accuracy`` and
 ``score_windows`` (trajectory scores of H+1-frame windows against their progress gains).
 """
@@ -47,6 +55,9 @@ from dreamsteer_jax.train import trainer
 from dreamsteer_jax.train.policy_train import fake_batch
 
 Reconstruct = Callable[[np.ndarray], np.ndarray]
+Imagine = Callable[[Mapping[str, np.ndarray]], np.ndarray]
+# the window fields ``imagine`` reads: the first frame's observation and the actions after it
+IMAGINE_FIELDS = ("images", "view_mask", "joint_pos", "ee_pos", "ee_quat", "gripper_width", "actions")
 
 
 def _scored_view(raw: Mapping[str, np.ndarray], cfg: ValueConfig) -> tuple[np.ndarray, np.ndarray]:
@@ -88,12 +99,70 @@ def tokenizer_reconstruct(vision, vision_params, num_views: int, view_index: int
     return lambda images: np.asarray(batched(jnp.asarray(images)))
 
 
+def world_model_imagine(vision, vision_params, world_model_params, view_index: int, horizon: int,
+                        dtype: str = "float32") -> Imagine:
+    """An ``imagine`` for ``train_value``: a window batch (``IMAGINE_FIELDS``: images
+    uint8[n, T, V, h, w, 3], view_mask, the state fields and actions f32[n, T, 7], T > ``horizon``)
+    -> uint8[n, H+1, h, w, 3], the ``view_index`` view of each window's imagined clip as steering
+    scores it (``steer.pipeline``): the first frame through the tokenizer, then the world model's
+    decoded rollout of the window's first H actions from that frame (precision ``dtype``,
+    ``SteerConfig.world_model_dtype``). Jitted (one compile per n); host in/out."""
+    from dreamsteer_jax.steer.pipeline import SteerParams, SteerSystem, decode_frame_view, imagine_latents
+    from dreamsteer_jax.types import Observation
+
+    system = SteerSystem(policy=None, vision=vision, value=None)
+    params = SteerParams(policy=None, vision=vision_params, world_model=world_model_params, value=None)
+
+    def one(images, view_mask, joint_pos, ee_pos, ee_quat, gripper_width, actions):
+        obs = Observation(images=images, view_mask=view_mask, joint_pos=joint_pos, ee_pos=ee_pos,
+                          ee_quat=ee_quat, gripper_width=gripper_width)
+        z0 = vision.encode(vision_params, images)
+        z = imagine_latents(system, params, obs, z0, actions[None], dtype)[0]  # [H, V, P, Dx]
+        decoded = jax.vmap(lambda zt: decode_frame_view(system, params, zt, view_index))(z)
+        return jnp.concatenate([decode_frame_view(system, params, z0, view_index)[None], decoded], axis=0)
+
+    batched = jax.jit(jax.vmap(one))
+
+    def imagine(raw: Mapping[str, np.ndarray]) -> np.ndarray:
+        missing = [k for k in IMAGINE_FIELDS if k not in raw]
+        if missing:
+            raise KeyError(f"imagine: window batch lacks fields {missing}")
+        t = np.asarray(raw["actions"]).shape[1]
+        if t < horizon + 1:
+            raise ValueError(f"imagine: expected windows of T >= horizon + 1 = {horizon + 1} steps, got {t}")
+        first = {k: jnp.asarray(np.asarray(raw[k])[:, 0]) for k in IMAGINE_FIELDS if k != "actions"}
+        return np.asarray(batched(**first, actions=jnp.asarray(np.asarray(raw["actions"])[:, :horizon])))
+
+    return imagine
+
+
+def _imagined_pairs(raw: Mapping[str, np.ndarray], valid: np.ndarray, cfg: ValueConfig, rng: np.random.Generator,
+                    imagine: Imagine) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """The windows whose pair comes from imagination: (rows [m], i [m], j [m], prev, next uint8[m, h, w, 3]).
+
+    ``round(imagined_pair_fraction * B)`` windows (at least one) are drawn and imagined, a fixed
+    count so that ``imagine`` compiles once; those without H+1 valid steps keep their real pair."""
+    b = valid.shape[0]
+    n = min(b, max(1, round(cfg.imagined_pair_fraction * b)))
+    rows = np.sort(rng.choice(b, n, replace=False))
+    clips = np.asarray(imagine({k: np.asarray(raw[k])[rows] for k in IMAGINE_FIELDS}))
+    h = clips.shape[1] - 1
+    if clips.ndim != 5 or clips.shape[0] != n or h < 1 or clips.dtype != np.uint8:
+        raise ValueError(f"imagine: expected uint8 clips [{n}, H+1 >= 2, h, w, 3], got {clips.dtype} {clips.shape}")
+    gap = rng.integers(1, h + 1, n)
+    i = rng.integers(0, h - gap + 1)
+    ok = valid[rows, : h + 1].all(axis=1)
+    k = np.arange(n)
+    return rows[ok], i[ok], (i + gap)[ok], clips[k, i][ok], clips[k, i + gap][ok]
+
+
 def value_pairs(
     raw: Mapping[str, np.ndarray],
     tokenizer: text_lib.Tokenizer,
     cfg: ValueConfig,
     rng: np.random.Generator,
     reconstruct: Reconstruct | None = None,
+    imagine: Imagine | None = None,
 ) -> dict[str, np.ndarray]:
     """Window batch -> one training pair per window (host side, numpy).
 
@@ -129,6 +198,9 @@ def value_pairs(
     if use_reconstruct:
         prev = np.where(both[:, None, None, None], _apply_reconstruct(reconstruct, prev), prev)
         nxt = np.where((both | next_only)[:, None, None, None], _apply_reconstruct(reconstruct, nxt), nxt)
+    if imagine is not None and cfg.imagined_pair_fraction > 0:  # drawn only when on, as above
+        r, i_imag, j_imag, prev_imag, next_imag = _imagined_pairs(raw, valid, cfg, rng, imagine)
+        i_idx[r], j_idx[r], prev[r], nxt[r] = i_imag, j_imag, prev_imag, next_imag
     gain = progress[rows, j_idx] - progress[rows, i_idx]
     instructions = list(raw["instruction"])
     if cfg.mismatch_pair_fraction > 0:  # drawn only when on: other configs keep their pairs
@@ -180,18 +252,24 @@ def train_value(
     reconstruct: Reconstruct | None = None,
     progress: bool = True,
     init: ValueModel | None = None,
+    imagine: Imagine | None = None,
 ) -> tuple[ValueModel, list[dict]]:
     """Trains the critic through ``trainer.fit``; returns (trained model, metric rows).
 
     Pair sampling is deterministic in ``(train_cfg.seed, step)``, so resumed runs see the same
     pairs. With an ``out_dir`` the final parameters are also saved to ``out_dir/model``.
     ``init``: a trained critic to continue from (warm start) instead of a fresh one.
+    ``imagine``: the world model's clips of a window (``world_model_imagine``), needed when
+    ``cfg.imagined_pair_fraction > 0``.
     """
+    if cfg.imagined_pair_fraction > 0 and imagine is None:
+        raise ValueError(f"ValueConfig.imagined_pair_fraction={cfg.imagined_pair_fraction}: needs an imagine function "
+                         "(world_model_imagine from a trained world model); got imagine=None")
     tokenizer = text_lib.Tokenizer.from_config(cfg.text)
 
     def pairs(step: int) -> dict[str, np.ndarray]:
         rng = np.random.default_rng([train_cfg.seed, step])
-        return value_pairs(get_batch(step), tokenizer, cfg, rng, reconstruct)
+        return value_pairs(get_batch(step), tokenizer, cfg, rng, reconstruct, imagine)
 
     model = init if init is not None else ValueModel(cfg, rngs=nnx.Rngs(train_cfg.seed))
     model, history = trainer.fit(
@@ -254,4 +332,5 @@ __all__ = [
     "train_value",
     "value_loss",
     "value_pairs",
+    "world_model_imagine",
 ]
