@@ -28,6 +28,7 @@ floor / median with floor = the cached (necessary) FLOPs / the card's peak dense
 from __future__ import annotations
 
 import dataclasses
+import functools
 import re
 import time
 from pathlib import Path
@@ -52,6 +53,8 @@ class Args:
     peak_tflops: float = 989.0  # dense bf16 peak of the card (H100 SXM / H200)
     torch_compile: bool = True
     torch_mode: str | None = None  # torch.compile mode (None = default; e.g. "max-autotune-no-cudagraphs")
+    # lax.scan unroll of the cached rollout's H steps (SteerConfig.rollout_unroll; >= H: no loop)
+    unroll: int = 1
     dump_hlo: bool = False  # write the cached variant's optimised HLO next to the results
     profile: str | None = None  # folder for a jax.profiler trace of 3 cached calls per view count (summarised
     # into the results by benchmarks/trace_summary.py: kernels, idle fraction, time by kernel category)
@@ -125,7 +128,8 @@ def run_views(args: Args, views: int, save=lambda rows, info: None) -> tuple[lis
 
     # the cached variant is compiled ahead of time so that its optimised HLO can be inspected
     t0 = time.perf_counter()
-    cached = jax.jit(wm.rollout_candidates).lower(params, z0, ctx, chunks, view_mask).compile()
+    cached = jax.jit(functools.partial(wm.rollout_candidates, unroll=args.unroll)).lower(
+        params, z0, ctx, chunks, view_mask).compile()
     compile_cached = time.perf_counter() - t0
     hlo = cached.as_text()
     if args.dump_hlo:
@@ -147,7 +151,7 @@ def run_views(args: Args, views: int, save=lambda rows, info: None) -> tuple[lis
     rows, outs = [], {}
     ref = None
     info = {"views": views, "tokens_per_frame": cfg.num_tokens, "params": wm.param_count(cfg), "floor_ms": floor_ms,
-            "attention": args.attention,
+            "attention": args.attention, "unroll": args.unroll,
             "gflop": {k: v / 1e9 for k, v in flops.items()}, "hlo_cached": hlo_stats(hlo)}
     print(f"cached HLO: {info['hlo_cached']}", flush=True)
     for variant in args.variants:  # in the order given (gpu_bench puts the slow recompute last)

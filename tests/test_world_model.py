@@ -4,6 +4,7 @@ input validation, and the sim/paper presets by abstract evaluation."""
 from __future__ import annotations
 
 import dataclasses
+import functools
 
 import chex
 import jax
@@ -154,6 +155,10 @@ def test_vmap_over_candidates_equals_loop(params, fns, seed):
     chex.assert_shape(shared, (c, h, V, P, DX))
     np.testing.assert_allclose(shared, loop, rtol=1e-4, atol=1e-4)
     assert not np.allclose(loop[0], loop[1], atol=1e-3)
+    # SteerConfig.rollout_unroll: unrolling the step loop (partly or wholly) computes the same
+    for unroll in (2, h):
+        unrolled = jax.jit(functools.partial(wm.rollout_candidates, unroll=unroll))(params, z, ctx, chunks, ALL)
+        np.testing.assert_allclose(unrolled, shared, rtol=1e-5, atol=1e-5)
 
 
 def test_rollout_traces_once(params):

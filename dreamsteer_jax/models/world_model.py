@@ -347,9 +347,12 @@ class WorldModel(nnx.Module):
 
     # ------------------------------------------------------- batched imagination (fast path)
 
-    def _imagine(self, z_ctx: Float[Array, "Tctx V P Dx"], ctl: Controls, view_mask: Bool[Array, "V"]):
+    def _imagine(self, z_ctx: Float[Array, "Tctx V P Dx"], ctl: Controls, view_mask: Bool[Array, "V"],
+                 unroll: int = 1):
         """Imagines C candidates from one shared context: ``ctl`` holds each candidate's full
         controls (fields [C, Tctx - 1 + H, .], states already imagined). Returns [C, H, V, P, Dx].
+        ``unroll``: ``lax.scan``'s unroll of the H steps (>= H: all of them, no loop left in the
+        program; the same result, a longer compile).
 
         1. Control stream, all candidates and all frames in one pass (it never reads the visual
            stream): per layer, the cross-attention keys/values of every frame.
@@ -430,7 +433,7 @@ class WorldModel(nnx.Module):
         step_kv = lambda a: jnp.moveaxis(a[:, :, tctx - 1 :], 2, 0)  # noqa: E731  [H, C, L, A, heads, Dh]
         z0 = jnp.broadcast_to(z_ctx[-1], (n_cand, *z_ctx.shape[1:]))
         _, preds = jax.lax.scan(body, (z0, rings, ring_pos),
-                                (jnp.arange(h, dtype=jnp.int32), step_kv(cross_k), step_kv(cross_v)))
+                                (jnp.arange(h, dtype=jnp.int32), step_kv(cross_k), step_kv(cross_v)), unroll=unroll)
         return jnp.swapaxes(preds, 0, 1)
 
     # ----------------------------------------------------------------- public API
@@ -492,11 +495,12 @@ class WorldModel(nnx.Module):
         context_controls: Controls,
         chunks: Float[Array, "C H 7"],
         view_mask: Bool[Array, "V"],
+        unroll: int = 1,
     ) -> Float[Array, "C H V P Dx"]:
         """``rollout`` for C candidate chunks sharing one context, as one batched computation
         (see ``_imagine``): the context frames are prefilled once, each step is one pass over
         all candidates' frames. ``context_controls``: ``actions`` [Tctx - 1, 7] (past) and
-        state fields [Tctx]."""
+        state fields [Tctx]. ``unroll``: of the H-step loop (``_imagine``)."""
         emb = self.embodiment
         self.check_latents(z_context, "z_context")
         self.check_view_mask(view_mask)
@@ -514,7 +518,7 @@ class WorldModel(nnx.Module):
                 context_controls[emb.action_field].dtype)], axis=0)
             return imagined_controls(emb, ctl, tctx)
 
-        out = self._imagine(z_context, jax.vmap(full)(chunks), view_mask)
+        out = self._imagine(z_context, jax.vmap(full)(chunks), view_mask, unroll)
         chex.assert_shape(out, (chunks.shape[0], chunks.shape[1], *z_context.shape[1:]))
         return out
 
@@ -616,8 +620,9 @@ def rollout_recompute(params: ModelParams, z_context, controls: Controls, view_m
     return params.merge().rollout_recompute(z_context, controls, view_mask, horizon)
 
 
-def rollout_candidates(params: ModelParams, z_context, context_controls: Controls, chunks, view_mask):
-    return params.merge().rollout_candidates(z_context, context_controls, chunks, view_mask)
+def rollout_candidates(params: ModelParams, z_context, context_controls: Controls, chunks, view_mask,
+                       unroll: int = 1):
+    return params.merge().rollout_candidates(z_context, context_controls, chunks, view_mask, unroll)
 
 
 # ------------------------------------------------------------------ analytic cost model

@@ -67,6 +67,9 @@ class SteerConfig:
     # latents inside the step (bf16 matmuls with float32 accumulation, bf16 KV rings: the rollout
     # holds most of a step's memory, results/step_memory.md); the imagined latents return as float32.
     world_model_dtype: str = "float32"
+    # ``lax.scan`` unroll of the rollout's H steps (models.world_model.WorldModel._imagine); H
+    # leaves no loop in the program (benchmarks/NOTES.md: whether that is faster on a GPU)
+    rollout_unroll: int = 1
 
     def __post_init__(self):
         if self.max_samples < 1:
@@ -78,6 +81,8 @@ class SteerConfig:
         if self.world_model_dtype not in WORLD_MODEL_DTYPES:
             raise ValueError(f"SteerConfig.world_model_dtype: expected one of {WORLD_MODEL_DTYPES}, "
                              f"got {self.world_model_dtype!r}")
+        if self.rollout_unroll < 1:
+            raise ValueError(f"SteerConfig.rollout_unroll: expected >= 1, got {self.rollout_unroll}")
         if self.score_chunk < 0:
             raise ValueError(f"SteerConfig.score_chunk: expected >= 0 (0 = all candidates at once), got {self.score_chunk}")
 
@@ -163,10 +168,12 @@ def to_uint8(x: Float[Array, "..."]) -> UInt8[Array, "..."]:
 
 
 def imagine_latents(system: SteerSystem, params: SteerParams, obs: Observation, z0: Float[Array, "V P Dx"],
-                    actions: Float[Array, "C H 7"], dtype: str = "float32") -> Float[Array, "C H V P Dx"]:
+                    actions: Float[Array, "C H 7"], dtype: str = "float32", unroll: int = 1
+                    ) -> Float[Array, "C H V P Dx"]:
     """World-model rollouts of every candidate from one shared context frame: the observation,
     whose encoding ``z0`` the caller computes (and may reuse). ``dtype``: the rollout's precision
-    (``SteerConfig.world_model_dtype``); the result is float32 either way."""
+    (``SteerConfig.world_model_dtype``), ``unroll`` its step loop's (``SteerConfig.rollout_unroll``);
+    the result is float32 either way."""
     wm_params = params.world_model
     if dtype != "float32":
         wm_params, z0 = wm_lib.cast_params(wm_params, jnp.dtype(dtype)), z0.astype(dtype)
@@ -176,7 +183,7 @@ def imagine_latents(system: SteerSystem, params: SteerParams, obs: Observation, 
         "ee_quat": obs.ee_quat[None],
         "gripper_width": obs.gripper_width[None],
     }
-    out = wm_lib.rollout_candidates(wm_params, z0[None], context_controls, actions, obs.view_mask)
+    out = wm_lib.rollout_candidates(wm_params, z0[None], context_controls, actions, obs.view_mask, unroll)
     return out.astype(jnp.float32)
 
 
@@ -230,7 +237,7 @@ def score_candidates(system: SteerSystem, cfg: SteerConfig, params: SteerParams,
     if cfg.scorer == "world_model":
         z0 = system.vision.encode(params.vision, obs.images)  # [V, P, Dx]
         per_candidate = imagine_latents(system, params, obs, z0, cands.actions,
-                                        cfg.world_model_dtype)  # [C, H, V, P, Dx]
+                                        cfg.world_model_dtype, cfg.rollout_unroll)  # [C, H, V, P, Dx]
         if cfg.reconstruct_current:
             current = decode_frame_view(system, params, z0, view)
         frames_of = jax.vmap(lambda zt: decode_frame_view(system, params, zt, view))  # [H, ...] -> [H, h, w, 3]
