@@ -204,7 +204,7 @@ def test_value_training_imagines_a_window_as_the_steering_step_does(system_and_p
               for k in ("images", "view_mask", "joint_pos", "ee_pos", "ee_quat", "gripper_width")}
     window["actions"] = np.zeros((1, h + 2, 7), np.float32)
     window["actions"][0, :h] = np.asarray(out.candidates.actions[c])
-    imagine = world_model_imagine(system.vision, params.vision, params.world_model, cfg.score_view, h)
+    imagine = world_model_imagine(system.vision, params.vision, params.world_model, cfg)
     clip = imagine(window)
     assert clip.shape == (1, h + 1, 32, 32, 3) and clip.dtype == np.uint8
     current = system.vision.decode(params.vision, system.vision.encode(params.vision, obs.images))[cfg.score_view]

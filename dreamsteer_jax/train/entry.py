@@ -156,8 +156,7 @@ def _imagine(cfg: Config, vision_params, out: str):
                                 f"on the world model's imagination, but {out!r} has no world_model yet; train it first "
                                 f"(dreamsteer train world-model --out {out})")
     wm = ModelParams.of(load_component(out, cfg, "world_model", _stored_dtype(out)))
-    return world_model_imagine(vision_lib.ConvTokenizer(cfg.vision), vision_params, wm, cfg.value.view_index,
-                               cfg.steer.horizon, cfg.steer.world_model_dtype)
+    return world_model_imagine(vision_lib.ConvTokenizer(cfg.vision), vision_params, wm, cfg.steer)
 
 
 def _policy_scenes(cfg: Config, data: Sequence[str], seed: int, progress: bool):

@@ -99,27 +99,30 @@ def tokenizer_reconstruct(vision, vision_params, num_views: int, view_index: int
     return lambda images: np.asarray(batched(jnp.asarray(images)))
 
 
-def world_model_imagine(vision, vision_params, world_model_params, view_index: int, horizon: int,
-                        dtype: str = "float32") -> Imagine:
+def world_model_imagine(vision, vision_params, world_model_params, steer) -> Imagine:
     """An ``imagine`` for ``train_value``: a window batch (``IMAGINE_FIELDS``: images
-    uint8[n, T, V, h, w, 3], view_mask, the state fields and actions f32[n, T, 7], T > ``horizon``)
-    -> uint8[n, H+1, h, w, 3], the ``view_index`` view of each window's imagined clip as steering
-    scores it (``steer.pipeline``): the first frame through the tokenizer, then the world model's
-    decoded rollout of the window's first H actions from that frame (precision ``dtype``,
-    ``SteerConfig.world_model_dtype``). Jitted (one compile per n); host in/out."""
+    uint8[n, T, V, h, w, 3], view_mask, the state fields and actions f32[n, T, 7], T > H)
+    -> uint8[n, H+1, h, w, 3], each window's clip as the steering step configured by ``steer``
+    (a ``steer.pipeline.SteerConfig``) scores it: its ``score_view`` of the first frame (through
+    the tokenizer when ``reconstruct_current``), then the world model's decoded rollout of the
+    window's first ``horizon`` actions from that frame, at its ``world_model_dtype`` and
+    ``rollout_unroll``. Jitted (one compile per n); host in/out."""
     from dreamsteer_jax.steer.pipeline import SteerParams, SteerSystem, decode_frame_view, imagine_latents
     from dreamsteer_jax.types import Observation
 
     system = SteerSystem(policy=None, vision=vision, value=None)
     params = SteerParams(policy=None, vision=vision_params, world_model=world_model_params, value=None)
+    view, horizon = steer.score_view, steer.horizon
 
     def one(images, view_mask, joint_pos, ee_pos, ee_quat, gripper_width, actions):
         obs = Observation(images=images, view_mask=view_mask, joint_pos=joint_pos, ee_pos=ee_pos,
                           ee_quat=ee_quat, gripper_width=gripper_width)
         z0 = vision.encode(vision_params, images)
-        z = imagine_latents(system, params, obs, z0, actions[None], dtype)[0]  # [H, V, P, Dx]
-        decoded = jax.vmap(lambda zt: decode_frame_view(system, params, zt, view_index))(z)
-        return jnp.concatenate([decode_frame_view(system, params, z0, view_index)[None], decoded], axis=0)
+        z = imagine_latents(system, params, obs, z0, actions[None], steer.world_model_dtype,
+                            steer.rollout_unroll)[0]  # [H, V, P, Dx]
+        decoded = jax.vmap(lambda zt: decode_frame_view(system, params, zt, view))(z)
+        current = decode_frame_view(system, params, z0, view) if steer.reconstruct_current else images[view]
+        return jnp.concatenate([current[None], decoded], axis=0)
 
     batched = jax.jit(jax.vmap(one))
 
