@@ -6,7 +6,10 @@ model -> value -> bundle, then a first steered-vs-unsteered check on held-out ob
 Data (all generated here with MJX; nothing is downloaded):
   policy data   noisy_expert demonstrations on `policy_train` (narrow: cubes only)
   world data    expert + noisy_expert + play + primitives + expert_branches on `world_train`
-                (broad procedural objects, never the held-out ones; --world-kinds) plus the policy data
+                (broad procedural objects, never the held-out ones; --world-kinds) plus the policy data;
+                ``--world-tasks world_train world_named`` adds other instances of the held-out and
+                instruction-following object categories (``sim.catalogue.named_variants``: the
+                evaluated instances never, the policy data never)
 The policy trains on the policy data only; tokenizer, value and world model on the world data.
 
 Rebuilding part of a bundle: ``--components policy --base dreamsteer_jax/checkpoints/sim`` trains
@@ -45,9 +48,13 @@ class Args:
     # the world dataset's data kinds (sim.expert.POLICIES); the shipped bundle's world model was
     # trained before expert_branches existed, on the first four
     world_kinds: tuple[str, ...] = ("expert", "noisy_expert", "play", "primitives", "expert_branches")
-    # an existing world dataset (e.g. the `world_world_train` folder of an earlier build's --data) to
-    # train on instead of generating ``world_episodes`` new ones per kind
-    world_data: str | None = None
+    # the tasks the world data is generated on, ``world_episodes`` per kind on each (sim.tasks:
+    # world_train = procedural objects, world_named = scaled, recoloured instances of the named
+    # held-out / instruction-following categories, for the world model and the critic only)
+    world_tasks: tuple[str, ...] = ("world_train",)
+    # existing world datasets (e.g. the `world_world_train` folder of an earlier build's --data) to
+    # train on instead of generating new ones (then --world-tasks is not used)
+    world_data: tuple[str, ...] = ()
     # the world model also trains on the policy demonstrations; off: on the world data only (the
     # policy demos otherwise outnumber each world kind's episodes)
     world_model_policy_data: bool = True
@@ -99,28 +106,38 @@ def main(args: Args) -> None:
                          "and for --warm-start")
     from dreamsteer_jax.sim.expert import POLICIES
 
+    from dreamsteer_jax.sim.tasks import get_task
+
     bad_kinds = [k for k in args.world_kinds if k not in POLICIES]
     if bad_kinds or not args.world_kinds:
         raise ValueError(f"--world-kinds: expected data kinds among {sorted(POLICIES)}, got {list(args.world_kinds)}")
+    if not args.world_tasks:
+        raise ValueError("--world-tasks: expected at least one task, got none")
+    for task in args.world_tasks:
+        get_task(task)  # unknown names fail here, before any data is generated
     rows = []
     data = Path(args.data)
-    specs = [(("noisy_expert",), "policy_train", args.policy_episodes, "policy"),
-             (args.world_kinds, "world_train", args.world_episodes * len(args.world_kinds), "world")]
+    # (kinds, task, episodes, role, reused folder or None); the list index seeds the generation
+    specs = [(("noisy_expert",), "policy_train", args.policy_episodes, "policy", args.policy_data)]
+    if args.world_data:
+        specs += [(args.world_kinds, "", 0, "world", d) for d in args.world_data]
+    else:
+        specs += [(args.world_kinds, task, args.world_episodes * len(args.world_kinds), "world", None)
+                  for task in args.world_tasks]
     # the datasets each trained component reads; only those are generated (or reused)
     reads = {"policy": {"policy"}, "tokenizer": {"world", "policy"}, "value": {"world", "policy"},
              "world-model": {"world", "policy"} if args.world_model_policy_data else {"world"}}
     needed = set().union(*(reads[c] for c in args.components))
     dirs = {}
-    for i, (kind, task, n, role) in enumerate(specs):  # i seeds the generation: stable whatever is skipped
+    for i, (kind, task, n, role, reuse) in enumerate(specs):  # i seeds the generation: stable whatever is skipped
         if role not in needed:
             continue
         t0 = time.time()
-        reuse = {"policy": args.policy_data, "world": args.world_data}[role]
         if reuse is not None:
             d, m = Path(reuse), read_data_manifest(reuse)
             stage = f"reuse {reuse}"
         else:
-            d = data / f"{role}_{task}"
+            d = data / f"{role}_{task.replace('/', '_')}"
             if d.exists():
                 shutil.rmtree(d)
             m = generate_dataset(kind, task, n, str(d), preset=args.preset, seed=args.seed * 100 + i,

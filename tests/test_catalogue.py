@@ -7,7 +7,8 @@ import pytest
 import yaml
 
 from dreamsteer_jax.sim import tasks as T
-from dreamsteer_jax.sim.catalogue import MAX_GRASP_WIDTH, load_catalogue, procedural_objects
+from dreamsteer_jax.sim.catalogue import (MAX_GRASP_WIDTH, NAMED_VARIANT_SPLITS, VARIANT_SCALE, check_graspable,
+                                          load_catalogue, named_variants, procedural_objects)
 
 
 @pytest.fixture(scope="module")
@@ -38,6 +39,24 @@ def test_procedural_deterministic_and_excludes_other_splits(cat):
             assert o.splits == ("world_train",)
     shapes = {o.shape for seed in range(20) for o in procedural_objects(cat, seed)}
     assert shapes == set(cat.procedural.shapes)
+
+
+def test_named_variants_are_other_instances_of_the_named_categories(cat):
+    a, b, c = named_variants(cat, 0), named_variants(cat, 0), named_variants(cat, 1)
+    assert a == b and a != c
+    originals = [o for o in cat.objects if set(o.splits) & set(NAMED_VARIANT_SPLITS)]
+    assert [v.display_name for v in a] == [o.display_name for o in originals]
+    for seed in range(10):
+        for v, o in zip(named_variants(cat, seed), originals):
+            # one uniform scale, at least VARIANT_SCALE[0] away from the evaluated instance
+            ratio = np.asarray(v.size) / np.asarray(o.size)
+            np.testing.assert_allclose(ratio, ratio[0], rtol=0.02)
+            assert VARIANT_SCALE[0] - 0.005 <= abs(ratio[0] - 1) <= VARIANT_SCALE[1] + 0.005
+            assert (v.shape, v.rgba, len(v.parts)) == (o.shape, o.rgba, len(o.parts))
+            assert v.splits == ("world_train",) and v.name != o.name
+            check_graspable(v, v.name)
+    with pytest.raises(ValueError, match=r"field 'splits' expected names from .*got \['kitchen'\]"):
+        named_variants(cat, 0, ("kitchen",))
 
 
 def _obj(**over):
@@ -86,7 +105,8 @@ def test_missing_file_and_unknown_names(tmp_path, cat):
 
 def test_task_registry_builds_every_task(cat):
     names = T.task_names(cat)
-    for name in names + ["world_train/7"]:
+    assert "world_named" in names
+    for name in names + ["world_train/7", "world_named/3"]:
         task = T.get_task(name, cat)
         task.validate()
         slots, slot_of = task.slots
@@ -96,7 +116,8 @@ def test_task_registry_builds_every_task(cat):
 
 
 @pytest.mark.parametrize("name, message", [
-    ("pick_banana", r"unknown task 'pick_banana'; valid tasks: policy_train, world_train, heldout_ood"),
+    ("pick_banana", r"unknown task 'pick_banana'; valid tasks: policy_train, world_train, world_named, heldout_ood"),
+    ("world_named/x", r"world_named/<seed> needs an integer seed"),
     ("heldout_ood/teapot", r"held-out objects are \['phone', 'mustard', 'whiteboard_eraser', 'blue_tape'\]"),
     ("instruction_following/can", r"instruction-following targets are \['sponge', 'banana', 'pencil_case'"),
     ("world_train/x", r"world_train/<seed> needs an integer seed"),

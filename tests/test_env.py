@@ -102,6 +102,22 @@ def test_reset_deterministic_per_rng_and_random_across(env, states):
     assert not bool(np.any(np.asarray(states.success))) and not bool(np.any(np.asarray(states.contact)))
 
 
+def test_world_named_colours_jitter_around_each_category():
+    named = E.make_env("world_named", "tiny")
+    s = jax.jit(jax.vmap(named.reset))(jax.random.split(jax.random.PRNGKey(1), 4))
+    j = named.task.colour_jitter
+    assert j > 0
+    slot_object = np.asarray(s.slot_object)
+    assert np.all((slot_object >= 0).sum(1) >= 1)
+    offsets = []
+    for b, k in zip(*np.nonzero(slot_object >= 0)):
+        base = np.asarray(named.task.objects[slot_object[b, k]].rgba[:3])
+        got = np.asarray(s.geom_rgba[b, named.info.colour_geoms[k, 0], :3])
+        assert np.all(np.abs(got - base) <= j + 1e-6)
+        offsets.append(got - base)
+    assert np.abs(np.asarray(offsets)).max() > 0.1 * j  # jittered, not the catalogue colour
+
+
 def test_reset_positions_match_a_full_forward(env, fns):
     """reset computes poses and contacts only (Env._positions); a full mjx.forward of the same state
     gives the same poses, contacts and observation, and stepping either gives the same state (up to

@@ -417,3 +417,51 @@ def procedural_objects(cat: Catalogue, seed: int) -> tuple[ObjectSpec, ...]:
             continue
         out.append(obj)
     return tuple(out)
+
+
+# Catalogue splits whose object CATEGORIES the broad (world-model and critic) data may show: other
+# instances of them, never the evaluated ones (see ``named_variants``).
+NAMED_VARIANT_SPLITS = ("heldout_ood", "instruction_following")
+VARIANT_SCALE = (0.1, 0.25)  # |scale - 1| of a variant: at least 10 % smaller or larger
+
+
+def named_variants(cat: Catalogue, seed: int, splits: tuple[str, ...] = NAMED_VARIANT_SPLITS
+                   ) -> tuple[ObjectSpec, ...]:
+    """One other instance of every catalogue object in ``splits``, deterministic in ``seed``: the
+    same category (display name, shape, visual parts, colour) uniformly scaled by ``1 +- s`` with s
+    in ``VARIANT_SCALE`` (mass by the cube), redrawn until graspable. The sim stand-in for the broad
+    knowledge a VLAC-like critic and a pretrained world model bring: they may have seen *a* banana,
+    the policy has seen none, and nobody trains on the banana that is evaluated.
+
+    Raises ValueError when ``splits`` selects no object or names an unknown split."""
+    bad = [s for s in splits if s not in SPLITS]
+    if bad:
+        raise ValueError(f"named_variants: field 'splits' expected names from {list(SPLITS)}, got {bad}")
+    originals = [o for o in cat.objects if set(o.splits) & set(splits)]
+    if not originals:
+        raise ValueError(f"named_variants: the catalogue has no object in splits {list(splits)}")
+    rng = np.random.default_rng(seed)
+    out = []
+    for o in originals:
+        for _ in range(100):
+            s = float(1.0 + rng.choice([-1.0, 1.0]) * rng.uniform(*VARIANT_SCALE))
+            obj = _scaled(o, s, f"variant_{seed}_{o.name}")
+            try:
+                check_graspable(obj, obj.name)
+            except ValueError:
+                continue
+            out.append(obj)
+            break
+        else:
+            raise ValueError(f"named_variants: no graspable scaled variant of {o.name!r} in 100 draws")
+    return tuple(out)
+
+
+def _scaled(o: ObjectSpec, s: float, name: str) -> ObjectSpec:
+    """``o`` uniformly scaled by ``s`` about its centre (sizes, part sizes and offsets; mass by s**3)."""
+    def sc(xs):
+        return tuple(round(float(x) * s, 4) for x in xs)
+
+    parts = tuple(dataclasses.replace(p, size=sc(p.size), pos=sc(p.pos)) for p in o.parts)
+    return dataclasses.replace(o, name=name, size=sc(o.size), mass=round(o.mass * s ** 3, 4),
+                               splits=("world_train",), parts=parts)

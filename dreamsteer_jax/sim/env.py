@@ -341,6 +341,10 @@ class Env:
         if self.task.random_colours:
             rgb = jax.random.uniform(k_col, (self.num_slots, 3), minval=0.05, maxval=0.95)
             colour = jnp.concatenate([rgb, jnp.ones((self.num_slots, 1))], -1)
+        if self.task.colour_jitter > 0:
+            j = self.task.colour_jitter
+            rgb = colour[:, :3] + jax.random.uniform(k_col, (self.num_slots, 3), minval=-j, maxval=j)
+            colour = colour.at[:, :3].set(jnp.clip(rgb, 0.0, 1.0))
         colour = colour.at[:, 3].set(1.0)
         cg = jnp.asarray(info.colour_geoms)
         rgba = jnp.asarray(self.render_static.geom_rgba, jnp.float32)

@@ -8,6 +8,9 @@ distinct object geometry, so a compiled step serves every episode of the task.
 Registry (``task_names()``):
   policy_train                      one cube (4 colours x 2 sizes), both receptacles
   world_train, world_train/<seed>   1-4 procedural objects (random shapes, sizes, colours)
+  world_named, world_named/<seed>   1-4 other instances of the held-out and instruction-following
+                                    objects (scaled 10-25 %, colours jittered): broad data for the
+                                    world model and critic only, never for the policy
   heldout_ood, heldout_ood/<obj>    phone, mustard, whiteboard eraser, blue tape (+ user objects)
   instruction_following[/<target>]  the paper's 4 scenes, a target and 3 distractors
   object/<name>                     any catalogue object alone (e.g. one a user added)
@@ -24,7 +27,8 @@ import jax.numpy as jnp
 from jaxtyping import Array, Bool, Float
 
 from dreamsteer_jax.models.text import format_instruction
-from dreamsteer_jax.sim.catalogue import Catalogue, ObjectSpec, ReceptacleSpec, load_catalogue, procedural_objects
+from dreamsteer_jax.sim.catalogue import (Catalogue, ObjectSpec, ReceptacleSpec, load_catalogue, named_variants,
+                                          procedural_objects)
 
 RECEPTACLES = ("brown_box", "black_bowl")
 
@@ -55,6 +59,7 @@ class TaskSpec:
     scenes: tuple[SceneSpec, ...]
     catalogue_ids: tuple[int, ...]  # per object; -1 for procedural objects
     random_colours: bool = False
+    colour_jitter: float = 0.0  # per-episode uniform +- offset of each RGB channel of the objects' colours
 
     @property
     def object_names(self) -> tuple[str, ...]:
@@ -113,10 +118,10 @@ def _recs(cat: Catalogue) -> tuple[ReceptacleSpec, ...]:
     return tuple(cat.receptacle(n) for n in RECEPTACLES)
 
 
-def _task(name: str, cat: Catalogue, objects, scenes, random_colours=False) -> TaskSpec:
+def _task(name: str, cat: Catalogue, objects, scenes, random_colours=False, colour_jitter=0.0) -> TaskSpec:
     ids = tuple(cat.index(o.name) if o.name in {c.name for c in cat.objects} else -1 for o in objects)
     t = TaskSpec(name=name, objects=tuple(objects), receptacles=_recs(cat), scenes=tuple(scenes),
-                 catalogue_ids=ids, random_colours=random_colours)
+                 catalogue_ids=ids, random_colours=random_colours, colour_jitter=colour_jitter)
     t.validate()
     return t
 
@@ -137,6 +142,17 @@ def _world_train(name: str, cat: Catalogue, seed: int) -> TaskSpec:
     return _task(name, cat, objs, [scene], random_colours=True)
 
 
+NAMED_COLOUR_JITTER = 0.08  # a banana stays yellow, but not always the same yellow
+NAMED_MAX_OBJECTS = 4  # objects on the table in a world_named scene, as in the paper's scenes
+
+
+def _world_named(name: str, cat: Catalogue, seed: int) -> TaskSpec:
+    objs = named_variants(cat, seed)
+    names = tuple(o.name for o in objs)
+    scene = SceneSpec(targets=names, distractors=names, num_distractors=(0, min(NAMED_MAX_OBJECTS, len(names)) - 1))
+    return _task(name, cat, objs, [scene], colour_jitter=NAMED_COLOUR_JITTER)
+
+
 def _if_task(name: str, cat: Catalogue, targets: tuple[str, ...]) -> TaskSpec:
     used: list[str] = []
     for t in targets:
@@ -150,7 +166,7 @@ def _if_task(name: str, cat: Catalogue, targets: tuple[str, ...]) -> TaskSpec:
 
 def task_names(catalogue: Catalogue | None = None) -> list[str]:
     cat = catalogue or load_catalogue()
-    names = ["policy_train", "world_train", "heldout_ood", "instruction_following"]
+    names = ["policy_train", "world_train", "world_named", "heldout_ood", "instruction_following"]
     names += [f"heldout_ood/{o.name}" for o in cat.split("heldout_ood")]
     names += [f"instruction_following/{t}" for t in IF_SCENES]
     names += [f"object/{o.name}" for o in cat.objects]
@@ -163,13 +179,17 @@ def get_task(name: str, catalogue: Catalogue | None = None) -> TaskSpec:
         raise TypeError(f"task name: expected str, got {type(name).__name__}")
     cat = catalogue or load_catalogue()
     family, _, arg = name.partition("/")
-    valid = "valid tasks: " + ", ".join(task_names(cat)) + ", world_train/<int seed>"
+    valid = "valid tasks: " + ", ".join(task_names(cat)) + ", world_train/<int seed>, world_named/<int seed>"
     if family == "policy_train" and not arg:
         return _split_task(name, cat, "policy_train")
     if family == "world_train":
         if arg and not arg.isdigit():
             raise KeyError(f"unknown task {name!r}: world_train/<seed> needs an integer seed; {valid}")
         return _world_train(name, cat, int(arg or 0))
+    if family == "world_named":
+        if arg and not arg.isdigit():
+            raise KeyError(f"unknown task {name!r}: world_named/<seed> needs an integer seed; {valid}")
+        return _world_named(name, cat, int(arg or 0))
     if family == "heldout_ood":
         if not arg:
             return _split_task(name, cat, "heldout_ood")
