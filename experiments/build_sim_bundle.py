@@ -105,7 +105,6 @@ def main(args: Args) -> None:
         raise ValueError("--base: needed when --components does not train all four (the rest comes from it) "
                          "and for --warm-start")
     from dreamsteer_jax.sim.expert import POLICIES
-
     from dreamsteer_jax.sim.tasks import get_task
 
     bad_kinds = [k for k in args.world_kinds if k not in POLICIES]

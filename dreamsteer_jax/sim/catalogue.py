@@ -411,12 +411,18 @@ def procedural_objects(cat: Catalogue, seed: int) -> tuple[ObjectSpec, ...]:
             name=f"procedural_{seed}_{len(out)}", shape=shape, size=tuple(round(x, 4) for x in size),
             rgba=(0.5, 0.5, 0.5, 1.0), mass=float(round(rng.uniform(*spec.mass), 3)),
             splits=("world_train",), display_name=_PROCEDURAL_NAMES[shape], friction=1.0)
-        try:
-            check_graspable(obj, obj.name)
-        except ValueError:
-            continue
-        out.append(obj)
+        if _graspable(obj):
+            out.append(obj)
     return tuple(out)
+
+
+def _graspable(obj: ObjectSpec) -> bool:
+    """Whether ``check_graspable`` accepts ``obj`` (for redrawing generated objects)."""
+    try:
+        check_graspable(obj, obj.name)
+    except ValueError:
+        return False
+    return True
 
 
 # Catalogue splits whose object CATEGORIES the broad (world-model and critic) data may show: other
@@ -446,12 +452,9 @@ def named_variants(cat: Catalogue, seed: int, splits: tuple[str, ...] = NAMED_VA
         for _ in range(100):
             s = float(1.0 + rng.choice([-1.0, 1.0]) * rng.uniform(*VARIANT_SCALE))
             obj = _scaled(o, s, f"variant_{seed}_{o.name}")
-            try:
-                check_graspable(obj, obj.name)
-            except ValueError:
-                continue
-            out.append(obj)
-            break
+            if _graspable(obj):
+                out.append(obj)
+                break
         else:
             raise ValueError(f"named_variants: no graspable scaled variant of {o.name!r} in 100 draws")
     return tuple(out)

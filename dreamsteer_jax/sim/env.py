@@ -341,7 +341,7 @@ class Env:
         if self.task.random_colours:
             rgb = jax.random.uniform(k_col, (self.num_slots, 3), minval=0.05, maxval=0.95)
             colour = jnp.concatenate([rgb, jnp.ones((self.num_slots, 1))], -1)
-        if self.task.colour_jitter > 0:
+        elif self.task.colour_jitter > 0:  # around the catalogue colour (same key: never both)
             j = self.task.colour_jitter
             rgb = colour[:, :3] + jax.random.uniform(k_col, (self.num_slots, 3), minval=-j, maxval=j)
             colour = colour.at[:, :3].set(jnp.clip(rgb, 0.0, 1.0))

@@ -153,6 +153,10 @@ def _world_named(name: str, cat: Catalogue, seed: int) -> TaskSpec:
     return _task(name, cat, objs, [scene], colour_jitter=NAMED_COLOUR_JITTER)
 
 
+# task families whose objects are generated from a seed: "<family>" is "<family>/0"
+_SEEDED = {"world_train": _world_train, "world_named": _world_named}
+
+
 def _if_task(name: str, cat: Catalogue, targets: tuple[str, ...]) -> TaskSpec:
     used: list[str] = []
     for t in targets:
@@ -179,17 +183,13 @@ def get_task(name: str, catalogue: Catalogue | None = None) -> TaskSpec:
         raise TypeError(f"task name: expected str, got {type(name).__name__}")
     cat = catalogue or load_catalogue()
     family, _, arg = name.partition("/")
-    valid = "valid tasks: " + ", ".join(task_names(cat)) + ", world_train/<int seed>, world_named/<int seed>"
+    valid = "valid tasks: " + ", ".join(task_names(cat)) + "".join(f", {f}/<int seed>" for f in _SEEDED)
     if family == "policy_train" and not arg:
         return _split_task(name, cat, "policy_train")
-    if family == "world_train":
+    if family in _SEEDED:
         if arg and not arg.isdigit():
-            raise KeyError(f"unknown task {name!r}: world_train/<seed> needs an integer seed; {valid}")
-        return _world_train(name, cat, int(arg or 0))
-    if family == "world_named":
-        if arg and not arg.isdigit():
-            raise KeyError(f"unknown task {name!r}: world_named/<seed> needs an integer seed; {valid}")
-        return _world_named(name, cat, int(arg or 0))
+            raise KeyError(f"unknown task {name!r}: {family}/<seed> needs an integer seed; {valid}")
+        return _SEEDED[family](name, cat, int(arg or 0))
     if family == "heldout_ood":
         if not arg:
             return _split_task(name, cat, "heldout_ood")
