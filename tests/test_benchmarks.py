@@ -186,6 +186,48 @@ def test_offline_selectors_pick_by_their_scores_and_the_policy_sample_ones_skip_
     assert rows["policy"]["value"] == pytest.approx(0.15) and rows["random"]["value"] == pytest.approx(gain.mean())
 
 
+def test_proposal_probe_curve_picks_among_the_first_k_samples_and_optionally_the_primitives():
+    from dreamsteer_jax.eval.probe import candidate_subset, masked_argmax
+    from dreamsteer_jax.steer.candidates import SOURCE_PRIMITIVE
+
+    pp = load_script("experiments/proposal_probe.py")
+    # two states, candidates: 3 policy samples then 1 primitive
+    source = np.array([[0, 1, 2, SOURCE_PRIMITIVE]] * 2)
+    gain = np.array([[0.1, 0.3, 0.5, 0.9], [0.4, 0.2, 0.0, -0.1]])
+    imagined = np.array([[0.0, 2.0, 1.0, 3.0], [0.0, 1.0, 2.0, 5.0]])  # prefers the primitive, then late samples
+    assert candidate_subset(source, 2, False)[0].tolist() == [True, True, False, False]
+    assert candidate_subset(source, 1, True)[0].tolist() == [True, False, False, True]
+    with pytest.raises(ValueError, match="no candidate"):
+        masked_argmax(gain, np.zeros_like(gain, bool))
+    rows = pp.selection_curve(dict(gain=gain, source=source, score_real=gain, score_imagined=imagined), (1, 2, 3))
+    by = {(r["k"], r["primitives"], r["selector"]): r for r in rows}
+    assert len(rows) == 3 * 2 * len(pp.SELECTORS)
+    for name in pp.SELECTORS:  # one sample: every selector is the unsteered policy
+        assert by[1, False, name]["value"] == pytest.approx(0.25) and by[1, False, name]["primitive_rate"] == 0.0
+    assert by[3, False, "best"]["value"] == pytest.approx(0.45)  # 0.5 and 0.4
+    assert by[2, False, "argmax_imagined"]["value"] == pytest.approx(0.25)  # 0.3 and 0.2
+    assert by[3, False, "argmax_imagined"]["value"] == pytest.approx(0.15)  # 0.3 and 0.0: more samples, worse pick
+    assert by[1, True, "argmax_imagined"]["value"] == pytest.approx(0.4) and by[1, True, "argmax_imagined"][
+        "primitive_rate"] == 1.0
+    assert by[3, True, "best"]["value"] == pytest.approx(0.65) and by[3, True, "best"]["se"] > 0
+
+
+@pytest.mark.slow  # the probe program compiles for minutes on the CPU, as test_score_horizon's
+def test_proposal_probe_runs_on_the_tiny_preset(tmp_path):
+    from dreamsteer_jax.bundle import save_random_bundle
+
+    save_random_bundle(tmp_path / "bundle", "tiny")
+    pp = load_script("experiments/proposal_probe.py")
+    with pytest.raises(ValueError, match="ks: expected positive"):
+        pp.main(pp.Args(checkpoints=str(tmp_path / "bundle"), preset="tiny", ks=(0, 2), results=str(tmp_path)))
+    pp.main(pp.Args(checkpoints=str(tmp_path / "bundle"), preset="tiny", states=2, batch=2, ks=(1, 3),
+                    results=str(tmp_path)))
+    data = json.loads((tmp_path / "proposal_probe.json").read_text())
+    assert {(r["k"], r["primitives"]) for r in data["rows"]} == {(1, False), (3, False), (1, True), (3, True)}
+    assert all(np.isfinite(r["value"]) for r in data["rows"]) and data["summary"]["policy"] == data["summary"]["best@1"]
+    assert data["summary"]["best@3"] >= data["summary"]["best@1"]
+
+
 def test_action_sensitivity_separates_a_faithful_from_an_action_blind_model():
     iq = load_script("experiments/imagination_quality.py")
     rng = np.random.default_rng(0)

@@ -24,8 +24,9 @@ true simulator and in the world model, and returns per candidate and step:
   source, actions [C], [C, H, 7] where each candidate came from and its actions
 
 ``clip_scores(system, params)`` re-scores a probe batch per step (consecutive and anchored pair
-scores of the imagined and real clips). ``selection(gain, source, pick)`` and
-``policy_sample_argmax(score, source)`` (host side, numpy) turn
+scores of the imagined and real clips). ``selection(gain, source, pick)``,
+``policy_sample_argmax(score, source)`` and ``masked_argmax(score, candidate_subset(source, k,
+primitives))`` (host side, numpy) turn
 per-state picks into the offline selection figures the probing experiments report.
 
 ``probe_states`` drives a batch of held-out episodes with the noisy expert for a few steps so the
@@ -133,7 +134,23 @@ def selection(gain: np.ndarray, source: np.ndarray, pick: np.ndarray) -> dict:
 def policy_sample_argmax(score: np.ndarray, source: np.ndarray) -> np.ndarray:
     """Per state [S], the index of the highest-``score`` [S, C] candidate among the policy
     samples only (the ``policy+steer`` choice: steering without primitives)."""
-    return np.where(source < SOURCE_PRIMITIVE, score, -np.inf).argmax(1)
+    return masked_argmax(score, candidate_subset(source, None, primitives=False))
+
+
+def candidate_subset(source: np.ndarray, k: int | None, primitives: bool) -> np.ndarray:
+    """Boolean mask over ``source`` ids: the first ``k`` policy samples (all when None) and, when
+    ``primitives``, the 8 primitives. Policy samples are i.i.d., so the first k of K_max slots are
+    a draw of k proposals: one probe at K_max gives the offline selection at every smaller k."""
+    is_policy = source < SOURCE_PRIMITIVE
+    keep = is_policy if k is None else is_policy & (source < k)
+    return keep | (~is_policy & primitives)
+
+
+def masked_argmax(score: np.ndarray, mask: np.ndarray) -> np.ndarray:
+    """Per state [S], the index of the highest ``score`` [S, C] where ``mask`` [S, C] is True."""
+    if not np.all(mask.any(-1)):
+        raise ValueError("masked_argmax: some state has no candidate in the mask")
+    return np.where(mask, score, -np.inf).argmax(-1)
 
 
 ADVANCE_CYCLE = (0, 15, 30, 45)  # noisy-expert steps before probing: reach, grasp, transport, place

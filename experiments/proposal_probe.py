@@ -1,0 +1,128 @@
+"""Offline proposal-count curve: how one-step selection scales with the number of policy samples K.
+
+    python experiments/proposal_probe.py --checkpoints runs/sim_bundle --states 64 --ks 1 3 5 7 16 32
+
+The closed-loop sweep (`proposal_count.py`, success vs K) needs hundreds of GPU episodes per K.
+This probe predicts its shape in one pass: from the probe states of `eval.probe` (held-out
+episodes advanced through reach, grasp and transport) it samples K_max = max(--ks) policy chunks
+plus the 8 primitives, rolls every one out in the true simulator and in the world model, and
+scores both clips with the learned value. Because the policy samples are i.i.d., the first k of
+them are a draw of k proposals, so one probe gives, for every k, the mean true progress gain of
+the candidate each selector picks among the first k samples (with or without the primitives):
+
+  best             the candidate with the highest true gain (oracle_all's choice: the ceiling)
+  argmax_real      the highest value score on TRUE frames (oracle_world's choice)
+  argmax_imagined  the highest value score on decoded imagination (DreamSteer's choice)
+
+k = 1 without primitives is the unsteered policy. Writes `results/proposal_probe.{json,md,png}`;
+``rows`` carry ``k``, ``primitives``, ``selector``, ``value`` (mean gain), ``se`` (standard error
+over states) and ``primitive_rate``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+
+import tyro
+
+SELECTORS = ("best", "argmax_real", "argmax_imagined")
+KEEP = ("gain", "score_real", "score_imagined", "source")  # the probe outputs this script reads
+
+
+@dataclasses.dataclass(frozen=True)
+class Args:
+    checkpoints: str | None = None  # bundle folder; default: the one shipped for the preset
+    preset: str = "sim"
+    task: str = "heldout_ood"
+    ks: tuple[int, ...] = (1, 3, 5, 7, 16, 32)
+    states: int = 64
+    batch: int = 16
+    seed: int = 0
+    results: str = "results"
+
+
+def selection_curve(res: dict, ks: tuple[int, ...]) -> list[dict]:
+    """Rows of the offline selection gain per (k, primitives, selector) from probe outputs ``res``
+    (``gain``, ``score_real``, ``score_imagined``, ``source``: [S, C], numpy)."""
+    import numpy as np
+
+    from dreamsteer_jax.eval.probe import candidate_subset, masked_argmax, selection
+
+    gain, source = res["gain"], res["source"]
+    n = gain.shape[0]
+    scores = {"best": gain, "argmax_real": res["score_real"], "argmax_imagined": res["score_imagined"]}
+    rows = []
+    for primitives in (False, True):
+        for k in ks:
+            mask = candidate_subset(source, k, primitives)
+            for name in SELECTORS:
+                pick = masked_argmax(scores[name], mask)
+                picked = gain[np.arange(n), pick]
+                rows.append({"k": k, "primitives": primitives, "selector": name,
+                             **selection(gain, source, pick), "se": float(picked.std(ddof=1) / np.sqrt(n)),
+                             "n": int(n)})
+    for r in rows:
+        r["value"] = r.pop("selection_gain")
+    return rows
+
+
+def main(args: Args) -> None:
+    import jax
+    import jax.numpy as jnp
+    import numpy as np
+
+    from dreamsteer_jax.bundle import load_bundle
+    from dreamsteer_jax.eval.closed_loop import instruction_table
+    from dreamsteer_jax.eval.probe import probe_batches
+    from dreamsteer_jax.eval.report import run_meta, write_results
+    from dreamsteer_jax.models import text as text_lib
+    from dreamsteer_jax.sim.env import make_env
+
+    if not args.ks or min(args.ks) < 1:
+        raise ValueError(f"Args.ks: expected positive sample counts, got {args.ks}")
+    t0 = time.time()
+    cfg, system, params = load_bundle(args.checkpoints, args.preset)
+    steer_cfg = dataclasses.replace(cfg.steer, max_samples=max(args.ks))
+    env = make_env(args.task, cfg.env)
+    table = jnp.asarray(instruction_table(env, text_lib.Tokenizer.from_config(cfg.policy.text)))
+    outs = []
+    for _, _, out in probe_batches(env, system, steer_cfg, params, table, args.states, args.batch, args.seed):
+        outs.append({k: np.asarray(jax.device_get(out[k])) for k in KEEP})
+        print(f"probed {sum(len(o['gain']) for o in outs)}/{args.states} states, {time.time() - t0:.0f} s", flush=True)
+    res = {k: np.concatenate([o[k] for o in outs]) for k in KEEP}
+    rows = selection_curve(res, tuple(sorted(set(args.ks))))
+    summary = {f"{r['selector']}{'+primitives' if r['primitives'] else ''}@{r['k']}": r["value"] for r in rows}
+    summary["policy"] = summary["best@1"]  # k = 1, no primitives: every selector picks the one sample
+    meta = run_meta("proposal_probe", args.preset, args.seed, time.time() - t0, config=dataclasses.asdict(args))
+    write_results("proposal_probe", rows, summary, meta, args.results,
+                  columns=["k", "primitives", "selector", "value", "se", "primitive_rate", "n"])
+    print(f"wrote {args.results}/proposal_probe.json ({time.time() - t0:.0f} s)", flush=True)
+    try:
+        _plot(rows, f"{args.results}/proposal_probe.png")
+    except ImportError as e:
+        print(f"skipped the plot: {e}", flush=True)
+
+
+def _plot(rows, path):
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(5.5, 3.5))
+    for name in SELECTORS:
+        for primitives, style in ((False, "-"), (True, "--")):
+            rs = [r for r in rows if r["selector"] == name and r["primitives"] == primitives]
+            ax.errorbar([r["k"] for r in rs], [r["value"] for r in rs], yerr=[r["se"] for r in rs], ls=style,
+                        marker="o", ms=3, capsize=2, label=f"{name}{' + primitives' if primitives else ''}")
+    ax.set_xscale("log", base=2)
+    ax.set_xlabel("policy samples k")
+    ax.set_ylabel("true progress gain of the pick")
+    ax.legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+
+
+if __name__ == "__main__":
+    main(tyro.cli(Args))
