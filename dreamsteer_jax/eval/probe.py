@@ -62,7 +62,8 @@ def make_probe(env, system: SteerSystem, cfg: SteerConfig):
         # latent MSE over the present views of frames [..., V, P, Dx] -> [...]
         view_mse = lambda d: jnp.sum(d ** 2 * w, axis=(-3, -2, -1)) / denom  # noqa: E731
         mse = lambda a: view_mse(a - z_true)  # noqa: E731
-        pair_mse = lambda a, b: view_mse(a[:, None] - b[None])  # noqa: E731  [C, C]
+        # [C, C], one row at a time: the broadcast [C, C, V, P, Dx] difference outgrows memory at K = 32
+        pair_mse = lambda a, b: jax.lax.map(lambda a_i: view_mse(a_i[None] - b), a)  # noqa: E731
         last_hat, last_true = z_hat[:, -1], z_true[:, -1]  # [C, V, P, Dx]
         v = cfg.score_view
         real = images[:, :, v]
