@@ -16,12 +16,15 @@ the candidate each selector picks among the first k samples (with or without the
 
 k = 1 without primitives is the unsteered policy. Writes `results/proposal_probe.{json,md,png}`;
 ``rows`` carry ``k``, ``primitives``, ``selector``, ``value`` (mean gain), ``se`` (standard error
-over states) and ``primitive_rate``.
+over states) and ``primitive_rate``. The per-state arrays the curve is computed from (``gain``,
+``score_real``, ``score_imagined``, ``source``: [states, K_max + 8]) go to
+`proposal_probe_arrays.npz`, so other selectors can be evaluated on them without probing again.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import os
 import time
 
 import tyro
@@ -91,6 +94,8 @@ def main(args: Args) -> None:
         outs.append({k: np.asarray(jax.device_get(out[k])) for k in KEEP})
         print(f"probed {sum(len(o['gain']) for o in outs)}/{args.states} states, {time.time() - t0:.0f} s", flush=True)
     res = {k: np.concatenate([o[k] for o in outs]) for k in KEEP}
+    os.makedirs(args.results, exist_ok=True)
+    np.savez_compressed(os.path.join(args.results, "proposal_probe_arrays.npz"), **res)
     rows = selection_curve(res, tuple(sorted(set(args.ks))))
     summary = {f"{r['selector']}{'+primitives' if r['primitives'] else ''}@{r['k']}": r["value"] for r in rows}
     summary["policy"] = summary["best@1"]  # k = 1, no primitives: every selector picks the one sample

@@ -226,6 +226,10 @@ def test_proposal_probe_runs_on_the_tiny_preset(tmp_path):
     assert {(r["k"], r["primitives"]) for r in data["rows"]} == {(1, False), (3, False), (1, True), (3, True)}
     assert all(np.isfinite(r["value"]) for r in data["rows"]) and data["summary"]["policy"] == data["summary"]["best@1"]
     assert data["summary"]["best@3"] >= data["summary"]["best@1"]
+    arrays = np.load(tmp_path / "proposal_probe_arrays.npz")
+    assert arrays["gain"].shape == arrays["score_imagined"].shape == (2, 3 + 8)
+    rerun = pp.selection_curve(dict(arrays), (1, 3))
+    assert [r["value"] for r in rerun] == pytest.approx([r["value"] for r in data["rows"]])
 
 
 def test_action_sensitivity_separates_a_faithful_from_an_action_blind_model():
