@@ -43,6 +43,7 @@ class Args:
     batch: int = 16
     seed: int = 0
     results: str = "results"
+    from_arrays: str | None = None  # a proposal_probe_arrays.npz: recompute the curve from it, no probing
 
 
 def selection_curve(res: dict, ks: tuple[int, ...]) -> list[dict]:
@@ -62,12 +63,20 @@ def selection_curve(res: dict, ks: tuple[int, ...]) -> list[dict]:
             for name in SELECTORS:
                 pick = masked_argmax(scores[name], mask)
                 picked = gain[np.arange(n), pick]
+                lift = picked - gain[:, 0]  # paired with the unsteered pick, the first policy sample
                 rows.append({"k": k, "primitives": primitives, "selector": name,
-                             **selection(gain, source, pick), "se": float(picked.std(ddof=1) / np.sqrt(n)),
-                             "n": int(n)})
+                             **selection(gain, source, pick), "se": _se(picked),
+                             "over_policy": float(lift.mean()), "over_policy_se": _se(lift), "n": int(n)})
     for r in rows:
         r["value"] = r.pop("selection_gain")
     return rows
+
+
+def _se(x) -> float:
+    """Standard error of the mean of ``x`` [S] over states."""
+    import numpy as np
+
+    return float(np.std(x, ddof=1) / np.sqrt(len(x))) if len(x) > 1 else float("nan")
 
 
 def main(args: Args) -> None:
@@ -78,13 +87,21 @@ def main(args: Args) -> None:
     from dreamsteer_jax.bundle import load_bundle
     from dreamsteer_jax.eval.closed_loop import instruction_table
     from dreamsteer_jax.eval.probe import probe_batches
-    from dreamsteer_jax.eval.report import run_meta, write_results
     from dreamsteer_jax.models import text as text_lib
     from dreamsteer_jax.sim.env import make_env
+    from dreamsteer_jax.steer.candidates import SOURCE_PRIMITIVE
 
     if not args.ks or min(args.ks) < 1:
         raise ValueError(f"Args.ks: expected positive sample counts, got {args.ks}")
     t0 = time.time()
+    if args.from_arrays:
+        res = dict(np.load(args.from_arrays))
+        k_max = int((res["source"][0] < SOURCE_PRIMITIVE).sum())
+        if max(args.ks) > k_max:
+            raise ValueError(f"Args.ks: expected values <= {k_max} (the policy samples in {args.from_arrays}), "
+                             f"got {max(args.ks)}")
+        _report(args, res, t0)
+        return
     cfg, system, params = load_bundle(args.checkpoints, args.preset)
     steer_cfg = dataclasses.replace(cfg.steer, max_samples=max(args.ks))
     env = make_env(args.task, cfg.env)
@@ -96,12 +113,20 @@ def main(args: Args) -> None:
     res = {k: np.concatenate([o[k] for o in outs]) for k in KEEP}
     os.makedirs(args.results, exist_ok=True)
     np.savez_compressed(os.path.join(args.results, "proposal_probe_arrays.npz"), **res)
+    _report(args, res, t0)
+
+
+def _report(args: Args, res: dict, t0: float) -> None:
+    """Writes the curve of probe arrays ``res`` (results file, Markdown, plot)."""
+    from dreamsteer_jax.eval.report import run_meta, write_results
+
     rows = selection_curve(res, tuple(sorted(set(args.ks))))
     summary = {f"{r['selector']}{'+primitives' if r['primitives'] else ''}@{r['k']}": r["value"] for r in rows}
     summary["policy"] = summary["best@1"]  # k = 1, no primitives: every selector picks the one sample
     meta = run_meta("proposal_probe", args.preset, args.seed, time.time() - t0, config=dataclasses.asdict(args))
     write_results("proposal_probe", rows, summary, meta, args.results,
-                  columns=["k", "primitives", "selector", "value", "se", "primitive_rate", "n"])
+                  columns=["k", "primitives", "selector", "value", "se", "over_policy", "over_policy_se",
+                           "primitive_rate", "n"])
     print(f"wrote {args.results}/proposal_probe.json ({time.time() - t0:.0f} s)", flush=True)
     try:
         _plot(rows, f"{args.results}/proposal_probe.png")

@@ -205,6 +205,8 @@ def test_proposal_probe_curve_picks_among_the_first_k_samples_and_optionally_the
     for name in pp.SELECTORS:  # one sample: every selector is the unsteered policy
         assert by[1, False, name]["value"] == pytest.approx(0.25) and by[1, False, name]["primitive_rate"] == 0.0
     assert by[3, False, "best"]["value"] == pytest.approx(0.45)  # 0.5 and 0.4
+    assert by[3, False, "best"]["over_policy"] == pytest.approx(0.2)  # paired with the first sample: +0.4, +0
+    assert by[1, False, "best"]["over_policy"] == 0.0 and by[1, False, "best"]["over_policy_se"] == 0.0
     assert by[2, False, "argmax_imagined"]["value"] == pytest.approx(0.25)  # 0.3 and 0.2
     assert by[3, False, "argmax_imagined"]["value"] == pytest.approx(0.15)  # 0.3 and 0.0: more samples, worse pick
     assert by[1, True, "argmax_imagined"]["value"] == pytest.approx(0.4) and by[1, True, "argmax_imagined"][
@@ -228,7 +230,10 @@ def test_proposal_probe_runs_on_the_tiny_preset(tmp_path):
     assert data["summary"]["best@3"] >= data["summary"]["best@1"]
     arrays = np.load(tmp_path / "proposal_probe_arrays.npz")
     assert arrays["gain"].shape == arrays["score_imagined"].shape == (2, 3 + 8)
-    rerun = pp.selection_curve(dict(arrays), (1, 3))
+    with pytest.raises(ValueError, match="ks: expected values <= 3"):
+        pp.main(pp.Args(from_arrays=str(tmp_path / "proposal_probe_arrays.npz"), ks=(1, 4), results=str(tmp_path)))
+    pp.main(pp.Args(from_arrays=str(tmp_path / "proposal_probe_arrays.npz"), ks=(1, 3), results=str(tmp_path / "re")))
+    rerun = json.loads((tmp_path / "re" / "proposal_probe.json").read_text())["rows"]
     assert [r["value"] for r in rerun] == pytest.approx([r["value"] for r in data["rows"]])
 
 
