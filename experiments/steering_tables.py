@@ -9,7 +9,9 @@ Writes (results.md shape; method names are the CLI's):
   results/instruction_following.json  Table 3: policy, full and the two oracles on the four
                                       distractor scenes; metric: contact with / grasp attempt on the
                                       named object (the paper's), success reported beside it
-  results/proposal_count.json         success vs K in --ks on one held-out object
+  results/proposal_count.json         success vs K in --ks on one held-out object, per method in
+                                      --k-methods (policy+steer: the policy samples alone;
+                                      full: with the primitives, the paper's)
 Every method of a table runs from the same initial scenes (paired rngs). Methods that differ only
 in traced flags share one compiled program; the oracles (true-simulator rollouts) need another, and
 "policy" / "random" (which ignore the scores) a third without the world model (OOD_RUN_ORDER).
@@ -45,6 +47,10 @@ INSTRUCTION_RUN_ORDER = ((("policy",), "none"), (("full",), "world_model"), (ORA
 RESUME_FIELDS = {"ood_objects": ("preset", "trials", "oracle_trials", "seed"),
                  "instruction_following": ("preset", "trials", "oracle_trials", "seed"),
                  "proposal_count": ("preset", "k_object", "k_trials", "seed")}
+# The scored methods whose proposals K counts, in the order they run: the policy samples alone
+# first, the curve experiments/proposal_probe.py finds most room in (offline, imagination-scored
+# full picks primitives and stays flat at K <= 32), then the paper's full set.
+K_METHODS = ("policy+steer", "full")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -55,6 +61,7 @@ class Args:
     oracle_trials: int | None = None  # default: trials; 0 skips the oracle rows
     tables: tuple[str, ...] = ("ood_objects", "instruction_following", "proposal_count")
     ks: tuple[int, ...] = (1, 3, 5, 7, 16, 32)
+    k_methods: tuple[str, ...] = K_METHODS  # in the order they run
     k_object: str = "mustard"
     k_trials: int = 100
     batch: int = 512
@@ -148,7 +155,8 @@ def earlier_part(args: Args, name: str, bundle_id: str, key: str = "method"):
     i.e. its measured rows (not the pooled "average" ones), the provenance of each earlier part
     (commit, device, date, wall, and the ``key`` values it measured) and its summary; ``([], [], {})``
     without ``--resume`` or a file. Refuses a file measured with other weights or another
-    ``RESUME_FIELDS`` value, naming the field and both values."""
+    ``RESUME_FIELDS`` value, naming the field and both values. ``key`` names the row field (or
+    fields, joined with "@") that tells one measured part from another."""
     path = Path(args.results) / f"{name}.json"
     if not (args.resume and path.exists()):
         return [], [], {}
@@ -164,8 +172,12 @@ def earlier_part(args: Args, name: str, bundle_id: str, key: str = "method"):
     parts = list(meta.get("parts", []))
     earlier = {v for p in parts for v in p["measured"]}
     parts.append({**{k: meta.get(k) for k in ("commit", "dirty", "device", "date", "wall_s")},
-                  "measured": sorted({r[key] for r in rows} - earlier)})
+                  "measured": sorted({_part_key(r, key) for r in rows} - earlier)})
     return rows, parts, payload["summary"]
+
+
+def _part_key(row: dict, key: str | tuple[str, ...]):
+    return row[key] if isinstance(key, str) else "@".join(str(row[f]) for f in key)
 
 
 def paper_order(rows):
@@ -192,6 +204,9 @@ def main(args: Args) -> None:
     from dreamsteer_jax.models import text as text_lib
     from dreamsteer_jax.sim.env import make_env
 
+    bad = [m for m in args.k_methods if m not in K_METHODS]
+    if "proposal_count" in args.tables and (bad or not args.k_methods):
+        raise ValueError(f"Args.k_methods: expected a non-empty subset of {K_METHODS}, got {args.k_methods}")
     cfg, system, params = load_bundle(args.checkpoints, args.preset)
     bundle_id = fingerprint(args.checkpoints, args.preset)
     tok = text_lib.Tokenizer.from_config(cfg.policy.text)
@@ -262,17 +277,19 @@ def main(args: Args) -> None:
         from dreamsteer_jax.steer.pipeline import method
 
         kmax = max(args.ks)
-        rows, parts, _ = earlier_part(args, "proposal_count", bundle_id, key="k")
+        rows, parts, _ = earlier_part(args, "proposal_count", bundle_id, key=("method", "k"))
         idx = eps[args.k_object]
         steer_cfg = dataclasses.replace(cfg.steer, max_samples=kmax)
-        todo = [k for k in args.ks if k not in {r["k"] for r in rows}]
-        for k in todo:  # one compile (max_samples = kmax); the live K is traced
-            res = run_episodes(env, system, params, steer_cfg, cfg.execute_steps, tok, method("full")[1], len(idx),
+        done = {(r["method"], r["k"]) for r in rows}
+        todo = [(m, k) for m in args.k_methods for k in args.ks if (m, k) not in done]
+        for name, k in todo:  # one compile (max_samples = kmax); the live K and the method are traced
+            res = run_episodes(env, system, params, steer_cfg, cfg.execute_steps, tok, method(name)[1], len(idx),
                                seed=args.seed + 2, num_samples=k, batch=args.batch, rng_index=idx)
-            rows.append({"method": "full", "object": args.k_object, "k": k, **rate_row(int(res.success.sum()), len(idx))})
+            rows.append({"method": name, "object": args.k_object, "k": k, **rate_row(int(res.success.sum()), len(idx))})
             print(rows[-1], flush=True)
-            rows.sort(key=lambda r: r["k"])
-            write_results("proposal_count", rows, {str(r["k"]): r["rate"] for r in rows},
+            rows.sort(key=lambda r: (args.k_methods.index(r["method"]) if r["method"] in args.k_methods
+                                     else len(args.k_methods), r["k"]))
+            write_results("proposal_count", rows, {f"{r['method']}@{r['k']}": r["rate"] for r in rows},
                           meta("proposal_count", t0, parts), args.results,
                           columns=["method", "object", "k", "trials", "successes", "rate", "ci95"])
 

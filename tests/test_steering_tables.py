@@ -85,3 +85,16 @@ def test_fingerprint_follows_the_files_not_the_folder(tmp_path):
     assert bundle.fingerprint(src, "tiny") == bundle.fingerprint(tmp_path / "b", "tiny")
     (tmp_path / "b" / "policy" / "w.bin").write_bytes(b"\x00\x02")
     assert bundle.fingerprint(src, "tiny") != bundle.fingerprint(tmp_path / "b", "tiny")
+
+
+def test_proposal_count_parts_are_told_apart_by_method_and_k(tmp_path):
+    args = st.Args(results=str(tmp_path), k_trials=4, resume=True)
+    rows = [{**_row(m, obj="mustard"), "k": k} for m in ("full", "policy+steer") for k in (1, 3)]
+    meta = report.run_meta("proposal_count", args.preset, args.seed, 5.0, config=dataclasses.asdict(args), bundle="b0")
+    report.write_results("proposal_count", rows[:3], {}, meta, tmp_path)
+    got, parts, _ = st.earlier_part(args, "proposal_count", "b0", key=("method", "k"))
+    assert [(r["method"], r["k"]) for r in got] == [("full", 1), ("full", 3), ("policy+steer", 1)]
+    assert parts[-1]["measured"] == ["full@1", "full@3", "policy+steer@1"]
+    with pytest.raises(ValueError, match=r"k_methods: expected a non-empty subset of \('policy\+steer', 'full'\), "
+                                         r"got \('random',\)"):
+        st.main(dataclasses.replace(args, tables=("proposal_count",), k_methods=("random",)))
