@@ -98,3 +98,19 @@ def test_proposal_count_parts_are_told_apart_by_method_and_k(tmp_path):
     with pytest.raises(ValueError, match=r"k_methods: expected a non-empty subset of \('policy\+steer', 'full'\), "
                                          r"got \('random',\)"):
         st.main(dataclasses.replace(args, tables=("proposal_count",), k_methods=("random",)))
+
+
+@pytest.mark.slow  # ~3 min of CPU compilation per run
+def test_proposal_count_sweeps_each_method_and_resumes_only_the_missing_k(tmp_path):
+    import json
+
+    bundle.save_random_bundle(tmp_path / "bundle", "tiny")
+    args = st.Args(checkpoints=str(tmp_path / "bundle"), preset="tiny", tables=("proposal_count",), ks=(1,),
+                   k_trials=2, batch=2, results=str(tmp_path))
+    st.main(args)
+    st.main(dataclasses.replace(args, ks=(1, 2), resume=True))
+    data = json.loads((tmp_path / "proposal_count.json").read_text())
+    assert [(r["method"], r["k"]) for r in data["rows"]] == [("policy+steer", 1), ("policy+steer", 2),
+                                                             ("full", 1), ("full", 2)]
+    assert [p["measured"] for p in data["meta"]["parts"]] == [["full@1", "policy+steer@1"]]
+    assert all(r["trials"] == 2 for r in data["rows"])
