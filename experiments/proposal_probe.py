@@ -107,8 +107,9 @@ def main(args: Args) -> None:
     env = make_env(args.task, cfg.env)
     table = jnp.asarray(instruction_table(env, text_lib.Tokenizer.from_config(cfg.policy.text)))
     outs = []
-    for _, _, out in probe_batches(env, system, steer_cfg, params, table, args.states, args.batch, args.seed):
-        outs.append({k: np.asarray(jax.device_get(out[k])) for k in KEEP})
+    for _, _, out in probe_batches(env, system, steer_cfg, params, table, args.states, args.batch, args.seed,
+                                   outputs=KEEP):
+        outs.append(jax.device_get(out))
         print(f"probed {sum(len(o['gain']) for o in outs)}/{args.states} states, {time.time() - t0:.0f} s", flush=True)
     res = {k: np.concatenate([o[k] for o in outs]) for k in KEEP}
     os.makedirs(args.results, exist_ok=True)
@@ -122,7 +123,7 @@ def _report(args: Args, res: dict, t0: float) -> None:
 
     rows = selection_curve(res, tuple(sorted(set(args.ks))))
     summary = {f"{r['selector']}{'+primitives' if r['primitives'] else ''}@{r['k']}": r["value"] for r in rows}
-    summary["policy"] = summary["best@1"]  # k = 1, no primitives: every selector picks the one sample
+    summary["policy"] = float(res["gain"][:, 0].mean())  # the first sample: no steering
     meta = run_meta("proposal_probe", args.preset, args.seed, time.time() - t0, config=dataclasses.asdict(args))
     write_results("proposal_probe", rows, summary, meta, args.results,
                   columns=["k", "primitives", "selector", "value", "se", "over_policy", "over_policy_se",

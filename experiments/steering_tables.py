@@ -51,6 +51,7 @@ RESUME_FIELDS = {"ood_objects": ("preset", "trials", "oracle_trials", "seed"),
 # first, the curve experiments/proposal_probe.py finds most room in (offline, imagination-scored
 # full picks primitives and stays flat at K <= 32), then the paper's full set.
 K_METHODS = ("policy+steer", "full")
+PROPOSAL_KEY = ("method", "k")  # what tells one measured row of proposal_count from another
 
 
 @dataclasses.dataclass(frozen=True)
@@ -277,7 +278,7 @@ def main(args: Args) -> None:
         from dreamsteer_jax.steer.pipeline import method
 
         kmax = max(args.ks)
-        rows, parts, _ = earlier_part(args, "proposal_count", bundle_id, key=("method", "k"))
+        rows, parts, _ = earlier_part(args, "proposal_count", bundle_id, key=PROPOSAL_KEY)
         idx = eps[args.k_object]
         steer_cfg = dataclasses.replace(cfg.steer, max_samples=kmax)
         done = {(r["method"], r["k"]) for r in rows}
@@ -289,7 +290,7 @@ def main(args: Args) -> None:
             print(rows[-1], flush=True)
             rows.sort(key=lambda r: (args.k_methods.index(r["method"]) if r["method"] in args.k_methods
                                      else len(args.k_methods), r["k"]))
-            write_results("proposal_count", rows, {f"{r['method']}@{r['k']}": r["rate"] for r in rows},
+            write_results("proposal_count", rows, {_part_key(r, PROPOSAL_KEY): r["rate"] for r in rows},
                           meta("proposal_count", t0, parts), args.results,
                           columns=["method", "object", "k", "trials", "successes", "rate", "ci95"])
 

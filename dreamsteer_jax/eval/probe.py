@@ -62,8 +62,7 @@ def make_probe(env, system: SteerSystem, cfg: SteerConfig):
         # latent MSE over the present views of frames [..., V, P, Dx] -> [...]
         view_mse = lambda d: jnp.sum(d ** 2 * w, axis=(-3, -2, -1)) / denom  # noqa: E731
         mse = lambda a: view_mse(a - z_true)  # noqa: E731
-        # [C, C], one row at a time: the broadcast [C, C, V, P, Dx] difference outgrows memory at K = 32
-        pair_mse = lambda a, b: jax.lax.map(lambda a_i: view_mse(a_i[None] - b), a)  # noqa: E731
+        pair_mse = lambda a, b: view_mse(a[:, None] - b[None])  # noqa: E731  [C, C]
         last_hat, last_true = z_hat[:, -1], z_true[:, -1]  # [C, V, P, Dx]
         v = cfg.score_view
         real = images[:, :, v]
@@ -158,14 +157,22 @@ ADVANCE_CYCLE = (0, 15, 30, 45)  # noisy-expert steps before probing: reach, gra
 
 
 def probe_batches(env, system: SteerSystem, cfg: SteerConfig, params: SteerParams, table, n_states: int,
-                  batch: int, seed: int):
+                  batch: int, seed: int, outputs: tuple[str, ...] | None = None):
     """Yields ``(states, tokens, outputs)`` per batch of ``batch`` probe states (the last may be
     shorter): ``n_states`` held-out episodes advanced by ``ADVANCE_CYCLE`` in turn, probed with
     candidates sampled from ``seed``. Every experiment that probes uses these states, so their
-    figures are comparable. ``table`` [objects, receptacles, L] holds the instruction tokens."""
+    figures are comparable. ``table`` [objects, receptacles, L] holds the instruction tokens.
+    ``outputs`` keeps only those probe outputs (default all): the compiled probe then drops the
+    work of the others (e.g. the [C, C] last-frame MSEs, which outgrow memory at large K)."""
     if n_states < 1 or batch < 1:
         raise ValueError(f"n_states, batch: expected >= 1, got {n_states}, {batch}")
-    probe = jax.jit(jax.vmap(make_probe(env, system, cfg), in_axes=(None, 0, 0, 0)))
+    full = make_probe(env, system, cfg)
+
+    def one(*args):
+        out = full(*args)
+        return out if outputs is None else {k: out[k] for k in outputs}
+
+    probe = jax.jit(jax.vmap(one, in_axes=(None, 0, 0, 0)))
     keys = jax.random.split(jax.random.key(seed), 2 * n_states)
     advance = np.resize(np.asarray(ADVANCE_CYCLE), n_states)
     for start in range(0, n_states, batch):
