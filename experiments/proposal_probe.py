@@ -40,7 +40,7 @@ class Args:
     task: str = "heldout_ood"
     ks: tuple[int, ...] = (1, 3, 5, 7, 16, 32)
     states: int = 64
-    batch: int = 4  # probe states per compiled batch: at K_max = 32, batch 4 took ~15 GB on the CPU, 8 over 24
+    batch: int = 4  # states per compiled batch; K_max = 32 with every probe output: ~15 GB on the CPU, 8: over 24
     seed: int = 0
     results: str = "results"
     from_arrays: str | None = None  # a proposal_probe_arrays.npz: recompute the curve from it, no probing
