@@ -31,8 +31,8 @@ class Args:
     # world-model rollout precisions compared side by side (SteerConfig.world_model_dtype); the
     # decode and value stages do not depend on it and are compiled once
     world_model_dtypes: tuple[str, ...] = ("float32", "bfloat16")
-    seed: int = 0
-    results: str = "results"
+    seed: int = 0  # the random weights
+    results: str = "results"  # folder the results files are written to
 
     def __post_init__(self):
         if not self.envs or any(n < 1 for n in self.envs):

@@ -58,7 +58,7 @@ class Args:
     # the world model also trains on the policy demonstrations; off: on the world data only (the
     # policy demos otherwise outnumber each world kind's episodes)
     world_model_policy_data: bool = True
-    gen_batch: int = 128
+    gen_batch: int = 128  # episodes simulated at once while generating data
     tokenizer_steps: int | None = None  # None: the preset's schedule
     policy_steps: int | None = None
     value_steps: int | None = None
@@ -71,7 +71,7 @@ class Args:
     # measured after a few steps, and stops at its share in any case (TrainConfig.time_limit_s).
     # None: no limit.
     budget_s: float | None = None
-    reserve_s: float = 25.0
+    reserve_s: float = 25.0  # seconds of --budget-s kept back for writing the bundle
     compact: bool = True  # store bundle parameters in bfloat16
     components: tuple[str, ...] = ("tokenizer", "policy", "value", "world-model")  # the ones trained here
     base: str | None = None  # bundle the components not trained here are copied from

@@ -51,8 +51,8 @@ class Args:
     stages: tuple[str, ...] = STAGES  # which of STAGES to time (empty: closed loop only)
     # "path=value" config edits, e.g. steer.world_model_dtype=bfloat16 (a bf16 rollout: half its memory)
     override: tuple[str, ...] = ()
-    seed: int = 0
-    results: str = "results"
+    seed: int = 0  # random weights (without --checkpoints), resets and episodes
+    results: str = "results"  # folder the results files are written to
 
 
 def timed(fn, calls: int, warmup: int) -> tuple[dict, float]:
