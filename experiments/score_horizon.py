@@ -9,6 +9,9 @@ and the same K policy samples + 8 primitives), each candidate's clip is scored b
 
   consecutive  sum_{t<k} progress(o_t, o_{t+1})  (k = H: the pipeline's score)
   anchored     progress(o_0, o_k)                (one pair, the current frame against frame k)
+  cross        mean_i progress(o^i_k, o_k)       (frame k against every candidate's frame k,
+                                                  the candidates of the state's whole pool: imagined
+                                                  frames of one step share the world model's drift)
 
 on two kinds of frames: ``imagined`` (decoded world-model rollouts, current frame through the
 tokenizer: what steering sees) and ``real`` (the true simulator's frames: oracle_world's view).
@@ -47,7 +50,7 @@ def selection_rows(gain, source, scores: dict, horizons) -> list[dict]:
     rows = []
     for (frames, rule), per_step in scores.items():
         for k in horizons:
-            s = per_step[:, :, :k].sum(-1) if rule == "consecutive" else per_step[:, :, k - 1]
+            s = per_step[:, :, :k].sum(-1) if rule == "consecutive" else per_step[:, :, k - 1]  # anchored, cross
             for cands, pick in (("all", s.argmax(1)), ("policy_samples", policy_sample_argmax(s, source))):
                 rows.append({"frames": frames, "rule": rule, "k": int(k), "candidates": cands,
                              **selection(gain, source, pick), "n": int(gain.shape[0])})

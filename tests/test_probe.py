@@ -92,7 +92,8 @@ def test_real_scores_and_gain_follow_their_definitions(probed):
 def test_score_horizon_clip_scores_sum_to_the_probe_scores(probed):
     """experiments/score_horizon.py on the probe's outputs: summed over H, the consecutive
     per-step scores are the probe's trajectory scores (imagined and real); the anchored score of
-    the first frame is the consecutive one; the selection rows cover every (frames, rule, k, pool)."""
+    the first frame is the consecutive one; the cross score is the mean progress from every
+    candidate's frame of that step; the selection rows cover every (frames, rule, k, pool)."""
     from test_benchmarks import load_script
 
     sh = load_script("experiments/score_horizon.py")
@@ -104,8 +105,15 @@ def test_score_horizon_clip_scores_sum_to_the_probe_scores(probed):
         np.testing.assert_allclose(scores[frames, "consecutive"].sum(-1), out[probe_key], rtol=1e-3, atol=1e-3)
         np.testing.assert_allclose(scores[frames, "anchored"][..., 0], scores[frames, "consecutive"][..., 0],
                                    rtol=1e-5, atol=1e-6)
+        # cross: candidate j's frame t against every candidate's frame t of the same state
+        s, j, t = 1, 3, h - 1
+        progress = lambda a, b: float(probed["system"].value.progress(probed["params"].value, a, b,  # noqa: E731
+                                                                      probed["tokens"][s]))
+        fr = out[frames][s, :, t]
+        want = np.mean([progress(fr[i], fr[j]) for i in range(SAMPLES + 8)])
+        np.testing.assert_allclose(scores[frames, "cross"][s, j, t], want, rtol=1e-4, atol=1e-5)
     rows = sh.selection_rows(out["gain"], out["source"], scores, (1, h))
-    assert len(rows) == 4 * 2 * 2
+    assert len(rows) == 6 * 2 * 2
     assert all(r["primitive_rate"] == 0.0 for r in rows if r["candidates"] == "policy_samples")
 
 

@@ -60,6 +60,20 @@ def test_trajectory_score_is_sum_of_consecutive_progress(critic):
     assert float(score(params, np.repeat(frames[:1], 4, 0), MUG)) == 0.0
 
 
+def test_progress_matrix_is_every_pair_of_progress(critic):
+    c, params, progress, _ = critic
+    images = np.random.default_rng(2).integers(0, 256, (3, S, S, 3), dtype=np.uint8)
+    m = np.asarray(jax.jit(c.progress_matrix)(params, images, MUG))
+    assert m.shape == (3, 3)
+    for i in range(3):
+        for j in range(3):
+            np.testing.assert_allclose(m[i, j], float(progress(params, images[i], images[j], MUG)), atol=1e-5)
+    np.testing.assert_array_equal(m, -m.T)
+    np.testing.assert_array_equal(np.diagonal(m), 0.0)
+    with pytest.raises(ValueError, match="images: expected shape"):
+        c.progress_matrix(params, images[0], MUG)
+
+
 def test_bad_inputs_raise(critic):
     c, params, _, _ = critic
     ok = jnp.zeros((S, S, 3), jnp.uint8)

@@ -23,8 +23,8 @@ true simulator and in the world model, and returns per candidate and step:
                           ``cfg.reconstruct_current``, as steer.pipeline scores it)
   source, actions [C], [C, H, 7] where each candidate came from and its actions
 
-``clip_scores(system, params)`` re-scores a probe batch per step (consecutive and anchored pair
-scores of the imagined and real clips). ``selection(gain, source, pick)``,
+``clip_scores(system, params)`` re-scores a probe batch per step (consecutive, anchored and
+cross-candidate pair scores of the imagined and real clips). ``selection(gain, source, pick)``,
 ``policy_sample_argmax(score, source)`` and ``masked_argmax(score, candidate_subset(source, k,
 primitives))`` (host side, numpy) turn
 per-state picks into the offline selection figures the probing experiments report.
@@ -101,23 +101,34 @@ def pair_scores(progress, current, frames):
     return jax.vmap(one)(frames)
 
 
+def cross_scores(progress_matrix, frames):
+    """Per-step cross-candidate scores [C, H] of clips ``frames`` [C, H, h, w, 3]: candidate j's
+    frame t against every candidate's frame t, ``mean_i progress(frames[i, t], frames[j, t])``
+    (``progress_matrix(images [C, ...]) -> [C, C]`` is the value model's). Frames of the same
+    step carry the same amount of world-model drift, so this compares like with like."""
+    per_step = jax.vmap(progress_matrix, in_axes=1)(frames)  # [H, C, C]
+    return per_step.mean(1).T
+
+
 def clip_scores(system, params):
     """A jitted ``(tokens, out) -> {(frames, rule): [S, C, H]}``: per-step pair scores of a probe
     batch (``out`` from ``eval.probe``), for frames in (imagined, real) and rule in (consecutive,
-    anchored). Imagined clips start from the probe's ``current_decoded`` frame, real ones from its
-    ``current`` frame, as its ``score_imagined`` and ``score_real`` do: summed over H, consecutive
-    gives those scores."""
+    anchored, cross; ``cross_scores``). Imagined clips start from the probe's ``current_decoded``
+    frame, real ones from its ``current`` frame, as its ``score_imagined`` and ``score_real`` do:
+    summed over H, consecutive gives those scores."""
 
     def one(tokens, current_decoded, current, imagined, real):
         progress = lambda a, b: system.value.progress(params.value, a, b, tokens)  # noqa: E731
-        return pair_scores(progress, current_decoded, imagined), pair_scores(progress, current, real)
+        matrix = lambda im: system.value.progress_matrix(params.value, im, tokens)  # noqa: E731
+        return ((*pair_scores(progress, current_decoded, imagined), cross_scores(matrix, imagined)),
+                (*pair_scores(progress, current, real), cross_scores(matrix, real)))
 
     batched = jax.jit(jax.vmap(one))
 
     def score_batch(tokens, out) -> dict:
-        (ci, ai), (cr, ar) = batched(tokens, out["current_decoded"], out["current"], out["imagined"], out["real"])
-        return {("imagined", "consecutive"): ci, ("imagined", "anchored"): ai,
-                ("real", "consecutive"): cr, ("real", "anchored"): ar}
+        per_frames = batched(tokens, out["current_decoded"], out["current"], out["imagined"], out["real"])
+        return {(frames, rule): x for frames, scores in zip(("imagined", "real"), per_frames)
+                for rule, x in zip(("consecutive", "anchored", "cross"), scores)}
 
     return score_batch
 

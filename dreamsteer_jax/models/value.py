@@ -21,9 +21,12 @@ encodes every frame once (vmap) and the instruction once; ``frames[0]`` is the r
 observation, the rest imagined (decoded) frames. Scores only need to rank the candidates of one
 steering step.
 
+``progress_matrix(images[N], tokens)[i, j] = progress(images[i], images[j])`` compares N frames
+with each other, each encoded once (e.g. the candidates' imagined frames of one step).
+
 ``ValueCritic`` wraps the module for the steering loop: ``critic.progress(params, a, b,
-tokens)`` and ``critic.trajectory_score(params, frames, tokens)`` take the module state as
-``params`` and are pure and jittable.
+tokens)``, ``critic.trajectory_score(params, frames, tokens)`` and ``critic.progress_matrix(params,
+images, tokens)`` take the module state as ``params`` and are pure and jittable.
 """
 
 from __future__ import annotations
@@ -180,6 +183,18 @@ class ValueModel(nnx.Module):
         chex.assert_shape(logits, (frames.shape[0] - 1,))
         return _odd_tanh(logits).sum()
 
+    def progress_matrix(self, images: UInt8[Array, "N h w 3"], tokens: Int[Array, "L"]) -> Float[Array, "N N"]:
+        """``M[i, j] = progress(images[i], images[j])`` for every pair, each image encoded once;
+        antisymmetric with a zero diagonal, as ``progress``."""
+        s = self.cfg.image_size
+        shape = getattr(images, "shape", None)
+        if shape is None or len(shape) != 4 or shape[1:] != (s, s, 3):
+            raise ValueError(f"images: expected shape (N, {s}, {s}, 3), got {shape}")
+        e = self.embed_text(tokens)
+        feats = jax.vmap(lambda img: self.features(img, e))(images)
+        logits = jax.vmap(lambda fa: jax.vmap(lambda fb: self.pair_logit(fa, fb, e))(feats))(feats)
+        return _odd_tanh(logits)
+
 
 class ValueCritic(FunctionalModel):
     """Functional wrapper: ``critic = ValueCritic(cfg); params = critic.init(rng)`` or
@@ -192,6 +207,9 @@ class ValueCritic(FunctionalModel):
 
     def trajectory_score(self, params, frames, instruction_tokens) -> Float[Array, ""]:
         return self.model(params).trajectory_score(frames, instruction_tokens)
+
+    def progress_matrix(self, params, images, instruction_tokens) -> Float[Array, "N N"]:
+        return self.model(params).progress_matrix(images, instruction_tokens)
 
 
 __all__ = ["PRESETS", "ValueConfig", "ValueCritic", "ValueModel"]
