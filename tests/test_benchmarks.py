@@ -428,7 +428,8 @@ def test_score_horizon_runs_on_the_tiny_preset(tmp_path):
                     results=str(tmp_path)))
     data = json.loads((tmp_path / "score_horizon.json").read_text())
     rows = data["rows"]
-    assert len(rows) == 2 * 2 * 2 * 2 and {r["frames"] for r in rows} == {"imagined", "real"}
+    assert len(rows) == 2 * 3 * 2 * 2 and {r["frames"] for r in rows} == {"imagined", "real"}  # frames, rules, k, pools
+    assert {r["rule"] for r in rows} == {"consecutive", "anchored", "cross"}
     by = {(r["frames"], r["rule"], r["k"], r["candidates"]): r for r in rows}
     for frames in ("imagined", "real"):  # one pair: both rules score the first frame alike
         for cands in ("all", "policy_samples"):
