@@ -171,14 +171,7 @@ class ValueModel(nnx.Module):
 
     def trajectory_score(self, frames: UInt8[Array, "H+1 h w 3"], tokens: Int[Array, "L"]) -> Float[Array, ""]:
         """Sum of consecutive-pair progress over ``frames`` (frames[0] = the real observation)."""
-        s = self.cfg.image_size
-        shape = getattr(frames, "shape", None)
-        if shape is None or len(shape) != 4 or shape[0] < 2 or shape[1:] != (s, s, 3):
-            raise ValueError(f"frames: expected shape (H+1 >= 2, {s}, {s}, 3), got {shape}")
-        if frames.dtype != jnp.uint8:
-            raise TypeError(f"frames: expected dtype uint8, got {frames.dtype}")
-        e = self.embed_text(tokens)
-        feats = jax.vmap(lambda img: self.features(img, e))(frames)
+        feats, e = self._encode_frames(frames, tokens, "frames", "H+1 >= 2", min_frames=2)
         logits = jax.vmap(lambda fa, fb: self.pair_logit(fa, fb, e))(feats[:-1], feats[1:])
         chex.assert_shape(logits, (frames.shape[0] - 1,))
         return _odd_tanh(logits).sum()
@@ -186,14 +179,21 @@ class ValueModel(nnx.Module):
     def progress_matrix(self, images: UInt8[Array, "N h w 3"], tokens: Int[Array, "L"]) -> Float[Array, "N N"]:
         """``M[i, j] = progress(images[i], images[j])`` for every pair, each image encoded once;
         antisymmetric with a zero diagonal, as ``progress``."""
-        s = self.cfg.image_size
-        shape = getattr(images, "shape", None)
-        if shape is None or len(shape) != 4 or shape[1:] != (s, s, 3):
-            raise ValueError(f"images: expected shape (N, {s}, {s}, 3), got {shape}")
-        e = self.embed_text(tokens)
-        feats = jax.vmap(lambda img: self.features(img, e))(images)
+        feats, e = self._encode_frames(images, tokens, "images", "N", min_frames=1)
         logits = jax.vmap(lambda fa: jax.vmap(lambda fb: self.pair_logit(fa, fb, e))(feats))(feats)
         return _odd_tanh(logits)
+
+    def _encode_frames(self, frames, tokens, name: str, leading: str, min_frames: int):
+        """Per-frame features [N, Df] of uint8 ``frames`` [N >= min_frames, h, w, 3] and the
+        instruction embedding [Dt], each computed once; bad shapes or dtypes raise naming ``name``."""
+        s = self.cfg.image_size
+        shape = getattr(frames, "shape", None)
+        if shape is None or len(shape) != 4 or shape[0] < min_frames or shape[1:] != (s, s, 3):
+            raise ValueError(f"{name}: expected shape ({leading}, {s}, {s}, 3), got {shape}")
+        if frames.dtype != jnp.uint8:
+            raise TypeError(f"{name}: expected dtype uint8, got {frames.dtype}")
+        e = self.embed_text(tokens)
+        return jax.vmap(lambda img: self.features(img, e))(frames), e
 
 
 class ValueCritic(FunctionalModel):
