@@ -171,8 +171,8 @@ def selection_rows(res) -> list[dict]:
     out = [{"metric": "selection_gain", "selector": "random", "value": float(gain.mean()), "n": int(gain.shape[0])}]
     for name, idx in picks.items():
         sel = selection(gain, source, idx)
-        out.append({"metric": "selection_gain", "selector": name, "value": sel["selection_gain"],
-                    "primitive_rate": sel["primitive_rate"], "n": int(gain.shape[0])})
+        out.append({"metric": "selection_gain", "selector": name, "value": sel.pop("selection_gain"), **sel,
+                    "n": int(gain.shape[0])})
     return out
 
 

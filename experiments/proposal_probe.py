@@ -6,7 +6,8 @@ The closed-loop sweep (`proposal_count.py`, success vs K) needs hundreds of GPU 
 This probe predicts its shape in one pass: from the probe states of `eval.probe` (held-out
 episodes advanced through reach, grasp and transport) it samples K_max = max(--ks) policy chunks
 plus the 8 primitives, rolls every one out in the true simulator and in the world model, and
-scores both clips with the learned value. Because the policy samples are i.i.d., the first k of
+scores both clips with the learned value (the summary's ``within_state_spearman`` says how well
+each score ranks one state's candidates: value error, world-model error, both). Because the policy samples are i.i.d., the first k of
 them are a draw of k proposals, so one probe gives, for every k, the mean true progress gain of
 the candidate each selector picks among the first k samples (with or without the primitives):
 
@@ -49,8 +50,6 @@ class Args:
 def selection_curve(res: dict, ks: tuple[int, ...]) -> list[dict]:
     """Rows of the offline selection gain per (k, primitives, selector) from probe outputs ``res``
     (``gain``, ``score_real``, ``score_imagined``, ``source``: [S, C], numpy)."""
-    import numpy as np
-
     from dreamsteer_jax.eval.probe import candidate_subset, masked_argmax, selection
 
     gain, source = res["gain"], res["source"]
@@ -62,21 +61,26 @@ def selection_curve(res: dict, ks: tuple[int, ...]) -> list[dict]:
             mask = candidate_subset(source, k, primitives)
             for name in SELECTORS:
                 pick = masked_argmax(scores[name], mask)
-                picked = gain[np.arange(n), pick]
-                lift = picked - gain[:, 0]  # paired with the unsteered pick, the first policy sample
                 rows.append({"k": k, "primitives": primitives, "selector": name,
-                             **selection(gain, source, pick), "se": _se(picked),
-                             "over_policy": float(lift.mean()), "over_policy_se": _se(lift), "n": int(n)})
+                             **selection(gain, source, pick), "n": int(n)})
     for r in rows:
         r["value"] = r.pop("selection_gain")
     return rows
 
 
-def _se(x) -> float:
-    """Standard error of the mean of ``x`` [S] over states."""
-    import numpy as np
+def rank_agreement(res: dict) -> dict:
+    """Within-state Spearman (``eval.probe.within_state_spearman``) of the three score pairs that
+    decide selection: the value on true frames against the true gain (value error), imagination's
+    score against the true frames' (world-model error) and against the gain (both), over the policy
+    samples and over all candidates. Keys ``"<a>~<b>/<pool>"``, values ``{mean, se, n}``."""
+    from dreamsteer_jax.eval.probe import candidate_subset, within_state_spearman
 
-    return float(np.std(x, ddof=1) / np.sqrt(len(x))) if len(x) > 1 else float("nan")
+    pairs = {"real~gain": ("score_real", "gain"), "imagined~real": ("score_imagined", "score_real"),
+             "imagined~gain": ("score_imagined", "gain")}
+    pools = {"policy_samples": candidate_subset(res["source"], None, primitives=False),
+             "all": candidate_subset(res["source"], None, primitives=True)}
+    return {f"{name}/{pool}": within_state_spearman(res[a], res[b], mask)
+            for name, (a, b) in pairs.items() for pool, mask in pools.items()}
 
 
 def main(args: Args) -> None:
@@ -124,6 +128,7 @@ def _report(args: Args, res: dict, t0: float) -> None:
     rows = selection_curve(res, tuple(sorted(set(args.ks))))
     summary = {f"{r['selector']}{'+primitives' if r['primitives'] else ''}@{r['k']}": r["value"] for r in rows}
     summary["policy"] = float(res["gain"][:, 0].mean())  # the first sample: no steering
+    summary["within_state_spearman"] = rank_agreement(res)
     meta = run_meta("proposal_probe", args.preset, args.seed, time.time() - t0, config=dataclasses.asdict(args))
     write_results("proposal_probe", rows, summary, meta, args.results,
                   columns=["k", "primitives", "selector", "value", "se", "over_policy", "over_policy_se",

@@ -17,14 +17,19 @@ on two kinds of frames: ``imagined`` (decoded world-model rollouts, current fram
 tokenizer: what steering sees) and ``real`` (the true simulator's frames: oracle_world's view).
 For each, the selection gain is the true progress gain over the chunk of the candidate picked by
 argmax, averaged over states, among all candidates and among the policy samples only; with the
-share of primitives picked. Baselines in the summary: the first policy sample (no steering), the
-best candidate (the ceiling), the mean candidate (random), the best policy sample.
-Writes results/score_horizon.json (+ .md).
+share of primitives picked and, paired state by state, the gain over the first policy sample
+(``over_policy`` +- ``over_policy_se``: does the rule beat no steering?). Baselines in the
+summary: the first policy sample (no steering), the best candidate (the ceiling), the mean
+candidate (random), the best policy sample.
+Writes results/score_horizon.json (+ .md) and the per-state arrays the rows come from
+(``gain``, ``source`` [S, C] and ``<frames>_<rule>`` [S, C, H] per-step scores) to
+results/score_horizon_arrays.npz, so other rules can be tried on them without probing again.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import os
 import time
 
 import tyro
@@ -83,13 +88,17 @@ def main(args: Args) -> None:
             acc.setdefault(k, []).append(np.asarray(x))
         print(f"scored {sum(len(g) for g in acc['gain'])}/{args.states} states, {time.time() - t0:.0f} s", flush=True)
     res = {k: np.concatenate(v) for k, v in acc.items()}
+    os.makedirs(args.results, exist_ok=True)
+    np.savez_compressed(os.path.join(args.results, "score_horizon_arrays.npz"),
+                        **{k if isinstance(k, str) else "_".join(k): v for k, v in res.items()})
     gain, source = res.pop("gain"), res.pop("source")
     rows = selection_rows(gain, source, res, args.horizons)
     summary = {"policy_first_sample": float(gain[:, 0].mean()), "best": float(gain.max(1).mean()),
                "random": float(gain.mean()),
                "best_policy_sample": selection(gain, source, policy_sample_argmax(gain, source))["selection_gain"],
                "states": int(gain.shape[0]), "candidates": int(gain.shape[1]), "horizon": h}
-    cols = ["frames", "rule", "k", "candidates", "selection_gain", "primitive_rate", "n"]
+    cols = ["frames", "rule", "k", "candidates", "selection_gain", "se", "over_policy", "over_policy_se",
+            "primitive_rate", "n"]
     write_results("score_horizon", rows, summary,
                   run_meta("score_horizon", args.preset, args.seed, time.time() - t0, config=dataclasses.asdict(args)),
                   args.results, columns=cols,

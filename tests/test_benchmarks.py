@@ -214,6 +214,25 @@ def test_proposal_probe_curve_picks_among_the_first_k_samples_and_optionally_the
     assert by[3, True, "best"]["value"] == pytest.approx(0.65) and by[3, True, "best"]["se"] > 0
 
 
+def test_within_state_spearman_ranks_inside_each_state_and_skips_constant_ones():
+    from dreamsteer_jax.eval.probe import within_state_spearman
+    from dreamsteer_jax.steer.candidates import SOURCE_PRIMITIVE
+
+    b = np.array([[0.0, 1.0, 2.0, 3.0, 9.0], [5.0, 6.0, 7.0, 8.0, 9.0], [1.0, 1.0, 1.0, 1.0, 0.0]])
+    a = np.array([[0.0, 1.0, 2.0, 3.0, -9.0], [8.0, 7.0, 6.0, 5.0, 0.0], [0.0, 1.0, 2.0, 3.0, 0.0]])
+    mask = np.array([[True] * 4 + [False]] * 3)  # the last candidate is out of the pool
+    # state 0 agrees (rho 1) and state 1 is reversed (-1): pooled over states both would look alike
+    # (both increase with the state's level); state 2's b is constant over the pool: no ranking
+    out = within_state_spearman(a, b, mask)
+    assert out["n"] == 2 and out["mean"] == pytest.approx(0.0) and out["se"] == pytest.approx(1.0)
+    pp = load_script("experiments/proposal_probe.py")
+    source = np.array([[0, 1, 2, 3, SOURCE_PRIMITIVE]] * 3)
+    agree = pp.rank_agreement(dict(gain=b, score_real=b, score_imagined=a, source=source))
+    assert agree["real~gain/policy_samples"]["mean"] == pytest.approx(1.0)
+    assert agree["imagined~real/policy_samples"] == out
+    assert agree["imagined~real/all"]["n"] == 3  # with the primitive, state 2 has a ranking
+
+
 @pytest.mark.slow  # the probe program compiles for minutes on the CPU, as test_score_horizon's
 def test_proposal_probe_runs_on_the_tiny_preset(tmp_path):
     from dreamsteer_jax.bundle import save_random_bundle
@@ -412,6 +431,7 @@ def test_score_horizon_selection_rows_truncate_and_anchor():
     assert by["anchored", 2, "all"]["selection_gain"] == pytest.approx(0.2)  # step 2 alone: 0, 0.9, -0.5
     assert by["consecutive", 1, "policy_samples"]["selection_gain"] == pytest.approx(0.2)
     assert by["consecutive", 1, "policy_samples"]["primitive_rate"] == 0.0
+    assert by["consecutive", 1, "all"]["over_policy"] == pytest.approx(0.4)  # the primitive over slot 0
 
 
 @pytest.mark.slow  # ~230 s of CPU compilation (the probe program again); test_probe covers clip_scores

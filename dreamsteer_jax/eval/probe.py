@@ -25,9 +25,9 @@ true simulator and in the world model, and returns per candidate and step:
 
 ``clip_scores(system, params)`` re-scores a probe batch per step (consecutive, anchored and
 cross-candidate pair scores of the imagined and real clips). ``selection(gain, source, pick)``,
-``policy_sample_argmax(score, source)`` and ``masked_argmax(score, candidate_subset(source, k,
-primitives))`` (host side, numpy) turn
-per-state picks into the offline selection figures the probing experiments report.
+``policy_sample_argmax(score, source)``, ``masked_argmax(score, candidate_subset(source, k,
+primitives))`` and ``within_state_spearman(a, b, mask)`` (host side, numpy) turn per-state picks
+and scores into the offline selection figures the probing experiments report.
 
 ``probe_states`` drives a batch of held-out episodes with the noisy expert for a few steps so the
 probed states cover reach, grasp and transport, not only the initial scene.
@@ -135,11 +135,33 @@ def clip_scores(system, params):
 
 def selection(gain: np.ndarray, source: np.ndarray, pick: np.ndarray) -> dict:
     """Offline one-step steering: ``pick`` [S] candidate indices into ``gain`` / ``source`` [S, C].
-    Returns the mean true gain of the picked candidates (``selection_gain``) and the share of
-    them that are primitives (``primitive_rate``)."""
-    rows = np.arange(gain.shape[0])
-    return {"selection_gain": float(gain[rows, pick].mean()),
-            "primitive_rate": float((source[rows, pick] >= SOURCE_PRIMITIVE).mean())}
+    Returns the mean true gain of the picked candidates (``selection_gain``) with its standard
+    error over states (``se``), the share of them that are primitives (``primitive_rate``), and the
+    gain over the unsteered pick, the first policy sample (slot 0), paired state by state
+    (``over_policy``, ``over_policy_se``): the figure that says whether a selector beats no steering."""
+    picked = gain[np.arange(gain.shape[0]), pick]
+    lift = picked - gain[:, 0]
+    return {"selection_gain": float(picked.mean()), "se": standard_error(picked),
+            "primitive_rate": float((source[np.arange(gain.shape[0]), pick] >= SOURCE_PRIMITIVE).mean()),
+            "over_policy": float(lift.mean()), "over_policy_se": standard_error(lift)}
+
+
+def standard_error(x: np.ndarray) -> float:
+    """Standard error of the mean of ``x`` [S] over states (nan for fewer than two)."""
+    return float(np.std(x, ddof=1) / np.sqrt(len(x))) if len(x) > 1 else float("nan")
+
+
+def within_state_spearman(a: np.ndarray, b: np.ndarray, mask: np.ndarray) -> dict:
+    """How well score ``a`` ranks the candidates of one state as ``b`` does: Spearman's rho over the
+    candidates where ``mask`` [S, C] is True, per state, then its mean and standard error over the
+    states (``n``) where neither is constant (a constant column has no ranking). Selection only
+    compares candidates of one state, so this is the agreement it depends on; pooled over states,
+    a correlation also counts which states are easy."""
+    from dreamsteer_jax.eval.metrics import spearman
+
+    rhos = np.array([spearman(a[i][mask[i]], b[i][mask[i]]) for i in range(a.shape[0])
+                     if np.ptp(a[i][mask[i]]) > 0 and np.ptp(b[i][mask[i]]) > 0])
+    return {"mean": float(rhos.mean()) if rhos.size else float("nan"), "se": standard_error(rhos), "n": int(rhos.size)}
 
 
 def policy_sample_argmax(score: np.ndarray, source: np.ndarray) -> np.ndarray:
