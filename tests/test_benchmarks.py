@@ -233,6 +233,29 @@ def test_within_state_spearman_ranks_inside_each_state_and_skips_constant_ones()
     assert agree["imagined~real/all"]["n"] == 3  # with the primitive, state 2 has a ranking
 
 
+def test_critic_readout_recovers_a_linear_ranking_within_states():
+    from dreamsteer_jax.steer.candidates import SOURCE_PRIMITIVE
+
+    cr = load_script("experiments/critic_readout.py")
+    rng = np.random.default_rng(0)
+    s, c, f = 64, 6, 5
+    w_true = rng.normal(size=f)
+    x = rng.normal(size=(s, c, f)) + 3.0 * rng.normal(size=(s, 1, f))  # a per-state offset the centring removes
+    gain = x @ w_true + 0.01 * rng.normal(size=(s, c)) + 5.0 * rng.normal(size=(s, 1))
+    w = cr.fit_ridge(x, gain, 1e-6)
+    assert np.allclose(w, w_true, atol=0.01)
+    ridge, cv = cr.choose_ridge(x, gain, (1e-3, 100.0))
+    assert ridge == 1e-3 and cv[1e-3] > 0.95 and set(cv) == {1e-3, 100.0}
+    source = np.array([[0, 1, 2, 3, SOURCE_PRIMITIVE, SOURCE_PRIMITIVE + 1]] * s)
+    rows = cr.readout_rows({"gain": gain, "source": source},
+                           {("real", "readout"): x @ w, ("real", "critic"): rng.normal(size=(s, c))})
+    by = {(r["score"], r["candidates"]): r for r in rows}
+    assert len(rows) == 4 and by["readout", "all"]["spearman"] > 0.95
+    assert by["readout", "all"]["selection_gain"] == pytest.approx(gain.max(1).mean(), abs=0.01)  # noise 0.01
+    assert by["readout", "policy_samples"]["primitive_rate"] == 0.0
+    assert by["critic", "all"]["spearman"] < 0.5
+
+
 @pytest.mark.slow  # the probe program compiles for minutes on the CPU, as test_score_horizon's
 def test_proposal_probe_runs_on_the_tiny_preset(tmp_path):
     from dreamsteer_jax.bundle import save_random_bundle

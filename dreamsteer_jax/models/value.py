@@ -183,6 +183,11 @@ class ValueModel(nnx.Module):
         logits = jax.vmap(lambda fa: jax.vmap(lambda fb: self.pair_logit(fa, fb, e))(feats))(feats)
         return _odd_tanh(logits)
 
+    def frame_features(self, images: UInt8[Array, "N h w 3"], tokens: Int[Array, "L"]) -> Float[Array, "N Df"]:
+        """The instruction-conditioned per-frame features the pair logit compares (probes read
+        them, e.g. experiments/critic_readout.py)."""
+        return self._encode_frames(images, tokens, "images", "N", min_frames=1)[0]
+
     def _encode_frames(self, frames, tokens, name: str, leading: str, min_frames: int):
         """Per-frame features [N, Df] of uint8 ``frames`` [N >= min_frames, h, w, 3] and the
         instruction embedding [Dt], each computed once; bad shapes or dtypes raise naming ``name``."""
@@ -210,6 +215,9 @@ class ValueCritic(FunctionalModel):
 
     def progress_matrix(self, params, images, instruction_tokens) -> Float[Array, "N N"]:
         return self.model(params).progress_matrix(images, instruction_tokens)
+
+    def frame_features(self, params, images, instruction_tokens) -> Float[Array, "N Df"]:
+        return self.model(params).frame_features(images, instruction_tokens)
 
 
 __all__ = ["PRESETS", "ValueConfig", "ValueCritic", "ValueModel"]
