@@ -21,8 +21,10 @@ The ridge weight is chosen by 4-fold cross-validation over the training states. 
 states of ``--test-task`` (held-out objects, the states every probe uses), it compares three
 scores per candidate, on imagined frames (decoded, what steering sees) and on true frames:
 
-  critic    the critic's own trajectory score (the pipeline's)
-  readout   the fitted ridge on that frame kind's features
+  critic          the critic's own trajectory score (the pipeline's)
+  readout         the ridge fitted on that frame kind's features over all candidates
+  readout_policy  the same fitted over the policy samples only (ranking them, not telling them
+                  from the primitives)
   (best     the true gain: the ceiling, in the summary)
 
 reporting the within-state Spearman with the gain (``eval.probe.within_state_spearman``) and the
@@ -30,12 +32,14 @@ one-step selection lift over the first policy sample (``eval.probe.selection``) 
 candidates and among the policy samples. A readout of imagined frames that ranks far better than
 the critic says the information is there and the critic should be trained on imagination; one
 that does not says the world model has to improve. Linear readout only: a bound from below.
-Writes results/critic_readout.json (+ .md).
+Writes results/critic_readout.json (+ .md) and the arrays the figures come from
+(``critic_readout_arrays.npz``: ``train_*`` / ``test_*`` gains, sources, critic scores and features).
 """
 
 from __future__ import annotations
 
 import dataclasses
+import os
 import time
 
 import tyro
@@ -58,34 +62,36 @@ class Args:
     results: str = "results"
 
 
-def centred(x):
-    """``x`` [S, C, ...] minus its mean over each state's candidates."""
-    return x - x.mean(1, keepdims=True)
+def centred(x, mask):
+    """``x`` [S, C, ...] minus its mean over each state's candidates where ``mask`` [S, C] is True."""
+    m = mask.reshape(mask.shape + (1,) * (x.ndim - 2)).astype(x.dtype)
+    return x - (x * m).sum(1, keepdims=True) / m.sum(1, keepdims=True)
 
 
-def fit_ridge(x, y, ridge: float):
-    """Least squares ``w`` [F] of within-state centred ``y`` [S, C] on centred ``x`` [S, C, F] with an
-    L2 penalty ``ridge`` times the number of rows (so the weight does not depend on the data size)."""
+def fit_ridge(x, y, ridge: float, mask):
+    """Least squares ``w`` [F] of ``y`` [S, C] on ``x`` [S, C, F], both centred within each state over
+    the candidates in ``mask`` [S, C] (the others are left out), with an L2 penalty ``ridge`` times
+    the number of rows (so the weight does not depend on the data size)."""
     import numpy as np
 
-    xs, ys = centred(x).reshape(-1, x.shape[-1]), centred(y).reshape(-1)
+    x, y = np.asarray(x, np.float64), np.asarray(y, np.float64)
+    xs, ys = centred(x, mask)[mask], centred(y, mask)[mask]
     a = xs.T @ xs + ridge * xs.shape[0] * np.eye(xs.shape[1])
     return np.linalg.solve(a, xs.T @ ys)
 
 
-def choose_ridge(x, y, ridges, folds: int = 4) -> tuple[float, dict]:
-    """The ridge weight with the best mean within-state Spearman over ``folds`` folds of the states
-    (fit on the others); returns it and every weight's cross-validated figure."""
+def choose_ridge(x, y, ridges, mask, folds: int = 4) -> tuple[float, dict]:
+    """The ridge weight with the best mean within-state Spearman (over ``mask``) across ``folds``
+    folds of the states (fit on the others); returns it and every weight's cross-validated figure."""
     import numpy as np
 
     from dreamsteer_jax.eval.probe import within_state_spearman
 
     fold = np.arange(x.shape[0]) % folds
-    every = np.ones(y.shape, bool)
     cv = {}
     for r in ridges:
-        rhos = [within_state_spearman(x[fold == f] @ fit_ridge(x[fold != f], y[fold != f], r), y[fold == f],
-                                      every[fold == f])["mean"] for f in range(folds)]
+        rhos = [within_state_spearman(x[fold == f] @ fit_ridge(x[fold != f], y[fold != f], r, mask[fold != f]),
+                                      y[fold == f], mask[fold == f])["mean"] for f in range(folds)]
         cv[r] = float(np.nanmean(rhos))
     return max(cv, key=cv.get), cv
 
@@ -115,7 +121,7 @@ def main(args: Args) -> None:
 
     from dreamsteer_jax.bundle import load_bundle
     from dreamsteer_jax.eval.closed_loop import instruction_table
-    from dreamsteer_jax.eval.probe import probe_batches
+    from dreamsteer_jax.eval.probe import candidate_subset, probe_batches
     from dreamsteer_jax.eval.report import markdown_table, run_meta, write_results
     from dreamsteer_jax.models import text as text_lib
     from dreamsteer_jax.sim.env import make_env
@@ -146,21 +152,25 @@ def main(args: Args) -> None:
             kept = {"gain": out["gain"], "source": out["source"], "score_imagined": out["score_imagined"],
                     "score_real": out["score_real"], **{f"features_{k}": v for k, v in f.items()}}
             for k, v in jax.device_get(kept).items():
-                acc.setdefault(k, []).append(np.asarray(v, np.float64 if k != "source" else np.int32))
+                acc.setdefault(k, []).append(np.asarray(v))  # float32 as computed; the fit casts up
             print(f"{task}: probed {sum(len(g) for g in acc['gain'])}/{n} states, {time.time() - t0:.0f} s",
                   flush=True)
         return {k: np.concatenate(v) for k, v in acc.items()}
 
     train = probe(args.train_task, args.train_states)
     test = probe(args.test_task, args.test_states)
+    os.makedirs(args.results, exist_ok=True)
+    np.savez_compressed(os.path.join(args.results, "critic_readout_arrays.npz"),
+                        **{f"{split}_{k}": v for split, res in (("train", train), ("test", test)) for k, v in res.items()})
     scores, chosen = {}, {}
     for frames in FRAMES:
         x = train[f"features_{frames}"]
-        ridge, cv = choose_ridge(x, train["gain"], args.ridges)
-        w = fit_ridge(x, train["gain"], ridge)
-        chosen[frames] = {"ridge": ridge, "cv_spearman": cv}
         scores[frames, "critic"] = test[f"score_{frames}"]
-        scores[frames, "readout"] = test[f"features_{frames}"] @ w
+        for name, primitives in (("readout", True), ("readout_policy", False)):
+            mask = candidate_subset(train["source"], None, primitives)
+            ridge, cv = choose_ridge(x, train["gain"], args.ridges, mask)
+            scores[frames, name] = test[f"features_{frames}"] @ fit_ridge(x, train["gain"], ridge, mask)
+            chosen[f"{frames}/{name}"] = {"ridge": ridge, "cv_spearman": cv}
     rows = readout_rows(test, scores)
     gain = test["gain"]
     summary = {"policy_first_sample": float(gain[:, 0].mean()), "best": float(gain.max(1).mean()),

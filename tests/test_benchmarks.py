@@ -242,10 +242,17 @@ def test_critic_readout_recovers_a_linear_ranking_within_states():
     w_true = rng.normal(size=f)
     x = rng.normal(size=(s, c, f)) + 3.0 * rng.normal(size=(s, 1, f))  # a per-state offset the centring removes
     gain = x @ w_true + 0.01 * rng.normal(size=(s, c)) + 5.0 * rng.normal(size=(s, 1))
-    w = cr.fit_ridge(x, gain, 1e-6)
+    every = np.ones((s, c), bool)
+    w = cr.fit_ridge(x, gain, 1e-6, every)
     assert np.allclose(w, w_true, atol=0.01)
-    ridge, cv = cr.choose_ridge(x, gain, (1e-3, 100.0))
+    ridge, cv = cr.choose_ridge(x, gain, (1e-3, 100.0), every)
     assert ridge == 1e-3 and cv[1e-3] > 0.95 and set(cv) == {1e-3, 100.0}
+    # masked-out candidates are left out of the fit: corrupting them changes nothing
+    some = every.copy()
+    some[:, -2:] = False
+    x_bad, gain_bad = x.copy(), gain.copy()
+    x_bad[:, -2:], gain_bad[:, -2:] = 1e3, -1e3
+    assert np.allclose(cr.fit_ridge(x_bad, gain_bad, 1e-2, some), cr.fit_ridge(x, gain, 1e-2, some))
     source = np.array([[0, 1, 2, 3, SOURCE_PRIMITIVE, SOURCE_PRIMITIVE + 1]] * s)
     rows = cr.readout_rows({"gain": gain, "source": source},
                            {("real", "readout"): x @ w, ("real", "critic"): rng.normal(size=(s, c))})
@@ -254,6 +261,26 @@ def test_critic_readout_recovers_a_linear_ranking_within_states():
     assert by["readout", "all"]["selection_gain"] == pytest.approx(gain.max(1).mean(), abs=0.01)  # noise 0.01
     assert by["readout", "policy_samples"]["primitive_rate"] == 0.0
     assert by["critic", "all"]["spearman"] < 0.5
+
+
+@pytest.mark.slow  # two tasks' probe programs compile for minutes on the CPU
+def test_critic_readout_runs_on_the_tiny_preset(tmp_path):
+    from dreamsteer_jax.bundle import save_random_bundle
+
+    save_random_bundle(tmp_path / "bundle", "tiny")
+    cr = load_script("experiments/critic_readout.py")
+    with pytest.raises(ValueError, match="train_states, test_states"):
+        cr.main(cr.Args(checkpoints=str(tmp_path / "bundle"), preset="tiny", train_states=4, results=str(tmp_path)))
+    cr.main(cr.Args(checkpoints=str(tmp_path / "bundle"), preset="tiny", train_states=8, test_states=2, batch=4,
+                    results=str(tmp_path)))
+    data = json.loads((tmp_path / "critic_readout.json").read_text())
+    assert {(r["frames"], r["score"], r["candidates"]) for r in data["rows"]} == {
+        (f, s, c) for f in ("imagined", "real") for s in ("critic", "readout", "readout_policy")
+        for c in ("all", "policy_samples")}
+    assert data["summary"]["ridge"]["real/readout"]["ridge"] in cr.Args().ridges
+    assert data["summary"]["train_states"] == 8
+    arrays = np.load(tmp_path / "critic_readout_arrays.npz")
+    assert arrays["train_features_imagined"].shape[:2] == arrays["train_gain"].shape == (8, 13)
 
 
 @pytest.mark.slow  # the probe program compiles for minutes on the CPU, as test_score_horizon's
