@@ -231,6 +231,8 @@ def test_within_state_spearman_ranks_inside_each_state_and_skips_constant_ones()
     assert agree["real~gain/policy_samples"]["mean"] == pytest.approx(1.0)
     assert agree["imagined~real/policy_samples"] == out
     assert agree["imagined~real/all"]["n"] == 3  # with the primitive, state 2 has a ranking
+    two = within_state_spearman(a[:, :2], b[:, :2], mask[:, :2])  # two candidates still rank (tiny K)
+    assert two["n"] == 2 and two["mean"] == pytest.approx(0.0)
 
 
 def test_critic_readout_recovers_a_linear_ranking_within_states():

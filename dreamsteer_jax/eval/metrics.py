@@ -36,7 +36,8 @@ def pearson(x, y) -> tuple[float, tuple[float, float]]:
     return r, (math.tanh(zr - half), math.tanh(zr + half))
 
 
-def _ranks(a: np.ndarray) -> np.ndarray:
+def average_ranks(a: np.ndarray) -> np.ndarray:
+    """0-based ranks of a 1-D array, ties sharing their mean rank."""
     order = np.argsort(a, kind="stable")
     ranks = np.empty(a.size, np.float64)
     ranks[order] = np.arange(a.size)
@@ -50,4 +51,4 @@ def _ranks(a: np.ndarray) -> np.ndarray:
 def spearman(x, y) -> float:
     """Spearman rank correlation (Pearson on average ranks)."""
     x, y = np.asarray(x, np.float64), np.asarray(y, np.float64)
-    return pearson(_ranks(x), _ranks(y))[0]
+    return pearson(average_ranks(x), average_ranks(y))[0]
