@@ -11,21 +11,23 @@ or only a better world model can.
 
 From probe states of ``world_train`` (training objects; ``eval.probe.probe_batches``: K policy
 samples + 8 primitives each, rolled out in the world model and the true simulator) it fits a ridge
-regression from the frozen critic's per-frame features (``ValueModel.features``, instruction
-conditioned) to the true progress gain over the chunk:
+regression from the frozen critic's per-frame features (``ValueModel.frame_features``,
+instruction conditioned) to the true progress gain over the chunk:
 
   x_c = features(last frame of candidate c) - features(the current frame it starts from)
 
 with x and the gain centred within each state (selection only compares one state's candidates).
-The ridge weight is chosen by 4-fold cross-validation over the training states. Then, on probe
-states of ``--test-task`` (held-out objects, the states every probe uses), it compares three
-scores per candidate, on imagined frames (decoded, what steering sees) and on true frames:
+The ridge weight is chosen by 4-fold cross-validation over the training states (folds drawn at
+random: consecutive probe states differ in their task phase, ``eval.probe.ADVANCE_CYCLE``). Then,
+on probe states of ``--test-task`` (held-out objects, the states every probe uses), it compares
+three scores per candidate, on imagined frames (decoded, what steering sees) and on true frames:
 
   critic          the critic's own trajectory score (the pipeline's)
   readout         the ridge fitted on that frame kind's features over all candidates
   readout_policy  the same fitted over the policy samples only (ranking them, not telling them
                   from the primitives)
-  (best     the true gain: the ceiling, in the summary)
+
+(the true gain's own pick, the ceiling, is ``best`` in the summary),
 
 reporting the within-state Spearman with the gain (``eval.probe.within_state_spearman``) and the
 one-step selection lift over the first policy sample (``eval.probe.selection``) among all
@@ -33,7 +35,8 @@ candidates and among the policy samples. A readout of imagined frames that ranks
 the critic says the information is there and the critic should be trained on imagination; one
 that does not says the world model has to improve. Linear readout only: a bound from below.
 Writes results/critic_readout.json (+ .md) and the arrays the figures come from
-(``critic_readout_arrays.npz``: ``train_*`` / ``test_*`` gains, sources, critic scores and features).
+(``critic_readout_arrays.npz``: ``train_*`` / ``test_*`` gains, sources, critic scores and
+features); ``--from-arrays`` refits and reports from such a file without probing again.
 """
 
 from __future__ import annotations
@@ -60,6 +63,7 @@ class Args:
     ridges: tuple[float, ...] = (1e-3, 1e-2, 1e-1, 1.0, 10.0, 100.0)  # candidate ridge weights (cross-validated)
     seed: int = 0
     results: str = "results"
+    from_arrays: str | None = None  # a critic_readout_arrays.npz: refit and report from it, no probing
 
 
 def centred(x, mask):
@@ -80,14 +84,15 @@ def fit_ridge(x, y, ridge: float, mask):
     return np.linalg.solve(a, xs.T @ ys)
 
 
-def choose_ridge(x, y, ridges, mask, folds: int = 4) -> tuple[float, dict]:
+def choose_ridge(x, y, ridges, mask, folds: int = 4, seed: int = 0) -> tuple[float, dict]:
     """The ridge weight with the best mean within-state Spearman (over ``mask``) across ``folds``
-    folds of the states (fit on the others); returns it and every weight's cross-validated figure."""
+    random folds of the states (fit on the others); returns it and every weight's cross-validated
+    figure."""
     import numpy as np
 
     from dreamsteer_jax.eval.probe import within_state_spearman
 
-    fold = np.arange(x.shape[0]) % folds
+    fold = np.random.default_rng(seed).permutation(x.shape[0]) % folds
     cv = {}
     for r in ridges:
         rhos = [within_state_spearman(x[fold == f] @ fit_ridge(x[fold != f], y[fold != f], r, mask[fold != f]),
@@ -121,8 +126,7 @@ def main(args: Args) -> None:
 
     from dreamsteer_jax.bundle import load_bundle
     from dreamsteer_jax.eval.closed_loop import instruction_table
-    from dreamsteer_jax.eval.probe import candidate_subset, probe_batches
-    from dreamsteer_jax.eval.report import markdown_table, run_meta, write_results
+    from dreamsteer_jax.eval.probe import probe_batches
     from dreamsteer_jax.models import text as text_lib
     from dreamsteer_jax.sim.env import make_env
 
@@ -130,6 +134,11 @@ def main(args: Args) -> None:
         raise ValueError(f"train_states, test_states: expected >= 8 (4 folds) and >= 2, "
                          f"got {args.train_states}, {args.test_states}")
     t0 = time.time()
+    if args.from_arrays:
+        arrays = dict(np.load(args.from_arrays))
+        split = lambda name: {k[len(name) + 1:]: v for k, v in arrays.items() if k.startswith(name + "_")}  # noqa: E731
+        _report(args, split("train"), split("test"), t0)
+        return
     cfg, system, params = load_bundle(args.checkpoints, args.preset)
 
     def features_of(tokens, current_decoded, current, imagined, real):
@@ -162,13 +171,21 @@ def main(args: Args) -> None:
     os.makedirs(args.results, exist_ok=True)
     np.savez_compressed(os.path.join(args.results, "critic_readout_arrays.npz"),
                         **{f"{split}_{k}": v for split, res in (("train", train), ("test", test)) for k, v in res.items()})
+    _report(args, train, test, t0)
+
+
+def _report(args: Args, train: dict, test: dict, t0: float) -> None:
+    """Fits the readouts on ``train``, scores ``test`` (probe arrays) and writes the results file."""
+    from dreamsteer_jax.eval.probe import candidate_subset
+    from dreamsteer_jax.eval.report import markdown_table, run_meta, write_results
+
     scores, chosen = {}, {}
     for frames in FRAMES:
         x = train[f"features_{frames}"]
         scores[frames, "critic"] = test[f"score_{frames}"]
         for name, primitives in (("readout", True), ("readout_policy", False)):
             mask = candidate_subset(train["source"], None, primitives)
-            ridge, cv = choose_ridge(x, train["gain"], args.ridges, mask)
+            ridge, cv = choose_ridge(x, train["gain"], args.ridges, mask, seed=args.seed)
             scores[frames, name] = test[f"features_{frames}"] @ fit_ridge(x, train["gain"], ridge, mask)
             chosen[f"{frames}/{name}"] = {"ridge": ridge, "cv_spearman": cv}
     rows = readout_rows(test, scores)

@@ -7,9 +7,10 @@ This probe predicts its shape in one pass: from the probe states of `eval.probe`
 episodes advanced through reach, grasp and transport) it samples K_max = max(--ks) policy chunks
 plus the 8 primitives, rolls every one out in the true simulator and in the world model, and
 scores both clips with the learned value (the summary's ``within_state_spearman`` says how well
-each score ranks one state's candidates: value error, world-model error, both). Because the policy samples are i.i.d., the first k of
-them are a draw of k proposals, so one probe gives, for every k, the mean true progress gain of
-the candidate each selector picks among the first k samples (with or without the primitives):
+each score ranks one state's candidates: value error, world-model error, both). Because the
+policy samples are i.i.d., the first k of them are a draw of k proposals, so one probe gives, for
+every k, the mean true progress gain of the candidate each selector picks among the first k
+samples (with or without the primitives):
 
   best             the candidate with the highest true gain (oracle_all's choice: the ceiling)
   argmax_real      the highest value score on TRUE frames (oracle_world's choice)

@@ -265,6 +265,27 @@ def test_critic_readout_recovers_a_linear_ranking_within_states():
     assert by["critic", "all"]["spearman"] < 0.5
 
 
+def test_critic_readout_refits_from_its_arrays(tmp_path):
+    from dreamsteer_jax.steer.candidates import SOURCE_PRIMITIVE
+
+    cr = load_script("experiments/critic_readout.py")
+    rng = np.random.default_rng(1)
+    source = np.array([[0, 1, 2, SOURCE_PRIMITIVE]])
+    arrays = {}
+    for split, s in (("train", 16), ("test", 4)):
+        feats = {f: rng.normal(size=(s, 4, 3)).astype(np.float32) for f in cr.FRAMES}
+        arrays.update({f"{split}_gain": feats["real"] @ np.array([1.0, 0.0, 0.0], np.float32),
+                       f"{split}_source": np.repeat(source, s, 0),
+                       **{f"{split}_score_{f}": rng.normal(size=(s, 4)).astype(np.float32) for f in cr.FRAMES},
+                       **{f"{split}_features_{f}": v for f, v in feats.items()}})
+    np.savez(tmp_path / "arrays.npz", **arrays)
+    cr.main(cr.Args(from_arrays=str(tmp_path / "arrays.npz"), results=str(tmp_path)))
+    data = json.loads((tmp_path / "critic_readout.json").read_text())
+    by = {(r["frames"], r["score"], r["candidates"]): r for r in data["rows"]}
+    assert len(by) == 2 * 3 * 2 and data["summary"]["train_states"] == 16
+    assert by["real", "readout", "all"]["spearman"] == pytest.approx(1.0)  # the gain is one feature
+
+
 @pytest.mark.slow  # two tasks' probe programs compile for minutes on the CPU
 def test_critic_readout_runs_on_the_tiny_preset(tmp_path):
     from dreamsteer_jax.bundle import save_random_bundle
