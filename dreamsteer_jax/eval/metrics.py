@@ -36,7 +36,7 @@ def pearson(x, y) -> tuple[float, tuple[float, float]]:
     return r, (math.tanh(zr - half), math.tanh(zr + half))
 
 
-def average_ranks(a: np.ndarray) -> np.ndarray:
+def _ranks(a: np.ndarray) -> np.ndarray:
     """0-based ranks of a 1-D array, ties sharing their mean rank."""
     order = np.argsort(a, kind="stable")
     ranks = np.empty(a.size, np.float64)
@@ -49,6 +49,9 @@ def average_ranks(a: np.ndarray) -> np.ndarray:
 
 
 def spearman(x, y) -> float:
-    """Spearman rank correlation (Pearson on average ranks)."""
+    """Spearman rank correlation (Pearson r of the average ranks) of two equal-length 1-D arrays of
+    >= 2 values; nan where either is constant. No interval, so fewer values than ``pearson`` needs."""
     x, y = np.asarray(x, np.float64), np.asarray(y, np.float64)
-    return pearson(average_ranks(x), average_ranks(y))[0]
+    if x.shape != y.shape or x.ndim != 1 or x.size < 2:
+        raise ValueError(f"spearman: need two equal-length 1-D arrays of >= 2 values, got {x.shape} and {y.shape}")
+    return float(np.corrcoef(_ranks(x), _ranks(y))[0, 1])

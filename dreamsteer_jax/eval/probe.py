@@ -157,12 +157,9 @@ def within_state_spearman(a: np.ndarray, b: np.ndarray, mask: np.ndarray) -> dic
     states (``n``) where neither is constant (a constant column has no ranking) and at least two
     candidates are in the mask. Selection only compares candidates of one state, so this is the
     agreement it depends on; pooled over states, a correlation also counts which states are easy."""
-    from dreamsteer_jax.eval.metrics import average_ranks
+    from dreamsteer_jax.eval.metrics import spearman
 
-    def rho(x, y):
-        return float(np.corrcoef(average_ranks(x), average_ranks(y))[0, 1])
-
-    rhos = np.array([rho(a[i][mask[i]], b[i][mask[i]]) for i in range(a.shape[0])
+    rhos = np.array([spearman(a[i][mask[i]], b[i][mask[i]]) for i in range(a.shape[0])
                      if mask[i].sum() >= 2 and np.ptp(a[i][mask[i]]) > 0 and np.ptp(b[i][mask[i]]) > 0])
     return {"mean": float(rhos.mean()) if rhos.size else float("nan"), "se": standard_error(rhos), "n": int(rhos.size)}
 
