@@ -23,7 +23,16 @@ summary: the first policy sample (no steering), the best candidate (the ceiling)
 candidate (random), the best policy sample.
 Writes results/score_horizon.json (+ .md) and the per-state arrays the rows come from
 (``gain``, ``source`` [S, C] and ``<frames>_<rule>`` [S, C, H] per-step scores) to
-results/score_horizon_arrays.npz, so other rules can be tried on them without probing again.
+results/score_horizon_arrays.npz, so other rules can be tried on them without probing again
+(``--from-arrays``).
+
+Comparing two bundles (say a retrained world model against the shipped one) on the same states:
+
+    python experiments/score_horizon.py --checkpoints <new bundle> --baseline <old run>/score_horizon_arrays.npz
+
+adds, per row, the gain of this run's pick over the baseline run's pick by the same rule, paired
+state by state (``over_baseline`` +- ``over_baseline_se``): the paired difference is several times
+tighter than the difference of two ``over_policy`` figures, which share the states' variance.
 """
 
 from __future__ import annotations
@@ -32,6 +41,7 @@ import dataclasses
 import os
 import time
 
+import numpy as np
 import tyro
 
 
@@ -45,39 +55,73 @@ class Args:
     horizons: tuple[int, ...] = (1, 2, 3, 5, 10)  # k values reported (each <= the steering horizon)
     seed: int = 0
     results: str = "results"
+    from_arrays: str | None = None  # a score_horizon_arrays.npz: report from it, no probing
+    baseline: str | None = None  # a score_horizon_arrays.npz of another bundle on the same states
 
 
-def selection_rows(gain, source, scores: dict, horizons) -> list[dict]:
+def _picks(per_step, source, rule: str, k: int) -> dict:
+    """The candidate each state picks [S], among all and among the policy samples, by ``rule`` at k."""
+    from dreamsteer_jax.eval.probe import policy_sample_argmax
+
+    s = per_step[:, :, :k].sum(-1) if rule == "consecutive" else per_step[:, :, k - 1]  # anchored, cross
+    return {"all": s.argmax(1), "policy_samples": policy_sample_argmax(s, source)}
+
+
+def selection_rows(gain, source, scores: dict, horizons, baseline: dict | None = None) -> list[dict]:
     """Rows of selection gain per (frames, rule, k, candidates). ``gain`` [S, C], ``source`` [S, C],
-    ``scores[(frames, rule)]`` [S, C, H] per-step pair scores."""
-    from dreamsteer_jax.eval.probe import policy_sample_argmax, selection
+    ``scores[(frames, rule)]`` [S, C, H] per-step pair scores. With ``baseline`` (the same keys, another
+    bundle's scores of the same states' candidates), each row also has the gain of its pick over the
+    baseline's pick, paired state by state (``over_baseline`` +- ``over_baseline_se``)."""
+    from dreamsteer_jax.eval.probe import selection, standard_error
 
     rows = []
+    idx = np.arange(gain.shape[0])
     for (frames, rule), per_step in scores.items():
         for k in horizons:
-            s = per_step[:, :, :k].sum(-1) if rule == "consecutive" else per_step[:, :, k - 1]  # anchored, cross
-            for cands, pick in (("all", s.argmax(1)), ("policy_samples", policy_sample_argmax(s, source))):
-                rows.append({"frames": frames, "rule": rule, "k": int(k), "candidates": cands,
-                             **selection(gain, source, pick), "n": int(gain.shape[0])})
+            base = _picks(baseline[frames, rule], source, rule, k) if baseline is not None else {}
+            for cands, pick in _picks(per_step, source, rule, k).items():
+                row = {"frames": frames, "rule": rule, "k": int(k), "candidates": cands, **selection(gain, source, pick)}
+                if baseline is not None:
+                    diff = gain[idx, pick] - gain[idx, base[cands]]
+                    row |= {"over_baseline": float(diff.mean()), "over_baseline_se": standard_error(diff)}
+                rows.append(row | {"n": int(gain.shape[0])})
     return rows
 
 
-def main(args: Args) -> None:
+def read_arrays(path: str) -> dict:
+    """A score_horizon_arrays.npz as ``{"gain", "source", (frames, rule): [S, C, H]}``."""
+    with np.load(path) as f:
+        arrays = {k: f[k] for k in f.files}
+    missing = {"gain", "source"} - set(arrays)
+    if missing:
+        raise ValueError(f"{path}: expected score_horizon arrays with 'gain' and 'source', missing {sorted(missing)}")
+    return {tuple(k.split("_", 1)) if k not in ("gain", "source") else k: v for k, v in arrays.items()}
+
+
+def check_baseline(baseline: dict, res: dict, path: str) -> None:
+    """The baseline must score the same states' candidates (same true gains) under the same rules."""
+    if baseline["gain"].shape != res["gain"].shape or not np.allclose(baseline["gain"], res["gain"], atol=1e-5):
+        raise ValueError(f"Args.baseline: {path} has gains of shape {baseline['gain'].shape} that differ from this "
+                         f"run's {res['gain'].shape}: not the same probe states (use the same --task, --states, --seed)")
+    missing = sorted(set(res) - set(baseline))
+    if missing:
+        raise ValueError(f"Args.baseline: {path} lacks the scores {missing} of this run")
+
+
+def probe(args: Args) -> tuple[dict, int]:
+    """Probe the bundle: ``{"gain", "source", (frames, rule): per-step scores}`` and the horizon H."""
     import jax.numpy as jnp
-    import numpy as np
 
     from dreamsteer_jax.bundle import load_bundle
     from dreamsteer_jax.eval.closed_loop import instruction_table
-    from dreamsteer_jax.eval.probe import clip_scores, policy_sample_argmax, probe_batches, selection
-    from dreamsteer_jax.eval.report import markdown_table, run_meta, write_results
+    from dreamsteer_jax.eval.probe import clip_scores, probe_batches
     from dreamsteer_jax.models import text as text_lib
     from dreamsteer_jax.sim.env import make_env
 
     t0 = time.time()
     cfg, system, params = load_bundle(args.checkpoints, args.preset)
     h = cfg.steer.horizon
-    if not all(1 <= k <= h for k in args.horizons):
-        raise ValueError(f"horizons: expected values in 1..{h} (the steering horizon), got {args.horizons}")
+    check_horizons(args.horizons, h)
     env = make_env(args.task, cfg.env)
     table = jnp.asarray(instruction_table(env, text_lib.Tokenizer.from_config(cfg.policy.text)))
     score_batch = clip_scores(system, params)
@@ -91,14 +135,37 @@ def main(args: Args) -> None:
     os.makedirs(args.results, exist_ok=True)
     np.savez_compressed(os.path.join(args.results, "score_horizon_arrays.npz"),
                         **{k if isinstance(k, str) else "_".join(k): v for k, v in res.items()})
+    return res, h
+
+
+def check_horizons(horizons, h: int) -> None:
+    if not all(1 <= k <= h for k in horizons):
+        raise ValueError(f"horizons: expected values in 1..{h} (the steering horizon), got {horizons}")
+
+
+def main(args: Args) -> None:
+    from dreamsteer_jax.eval.probe import policy_sample_argmax, selection
+    from dreamsteer_jax.eval.report import markdown_table, run_meta, write_results
+
+    t0 = time.time()
+    baseline = read_arrays(args.baseline) if args.baseline else None  # a bad path fails before probing
+    if args.from_arrays:
+        res = read_arrays(args.from_arrays)
+        h = next(v.shape[-1] for k, v in res.items() if isinstance(k, tuple))  # per-step scores [S, C, H]
+        check_horizons(args.horizons, h)
+    else:
+        res, h = probe(args)
+    if baseline is not None:
+        check_baseline(baseline, res, args.baseline)
     gain, source = res.pop("gain"), res.pop("source")
-    rows = selection_rows(gain, source, res, args.horizons)
+    rows = selection_rows(gain, source, res, args.horizons,
+                          {k: v for k, v in baseline.items() if isinstance(k, tuple)} if baseline else None)
     summary = {"policy_first_sample": float(gain[:, 0].mean()), "best": float(gain.max(1).mean()),
                "random": float(gain.mean()),
                "best_policy_sample": selection(gain, source, policy_sample_argmax(gain, source))["selection_gain"],
                "states": int(gain.shape[0]), "candidates": int(gain.shape[1]), "horizon": h}
     cols = ["frames", "rule", "k", "candidates", "selection_gain", "se", "over_policy", "over_policy_se",
-            "primitive_rate", "n"]
+            *(["over_baseline", "over_baseline_se"] if baseline else []), "primitive_rate", "n"]
     write_results("score_horizon", rows, summary,
                   run_meta("score_horizon", args.preset, args.seed, time.time() - t0, config=dataclasses.asdict(args)),
                   args.results, columns=cols,

@@ -507,6 +507,33 @@ def test_score_horizon_selection_rows_truncate_and_anchor():
     assert by["consecutive", 1, "all"]["over_policy"] == pytest.approx(0.4)  # the primitive over slot 0
 
 
+def test_score_horizon_from_arrays_and_paired_baseline(tmp_path):
+    """--from-arrays reports from saved arrays; --baseline adds this run's gain over the baseline's pick,
+    state by state, and refuses arrays of other states."""
+    from dreamsteer_jax.steer.candidates import SOURCE_PRIMITIVE
+
+    sh = load_script("experiments/score_horizon.py")
+    gain = np.array([[0.1, 0.2, 0.5], [0.3, 0.0, 0.0]])
+    source = np.array([[0, 1, SOURCE_PRIMITIVE]] * 2)
+    # per-step scores [S=2, C=3, H=2]; the new bundle picks candidate 2 then 0, the baseline 1 then 1
+    new = np.array([[[0, 0], [0, 0], [1, 1]], [[1, 1], [0, 0], [0, 0]]], float)
+    old = np.array([[[0, 0], [1, 1], [0, 0]], [[0, 0], [1, 1], [0, 0]]], float)
+    np.savez(tmp_path / "new.npz", gain=gain, source=source, imagined_consecutive=new)
+    np.savez(tmp_path / "old.npz", gain=gain, source=source, imagined_consecutive=old)
+    sh.main(sh.Args(from_arrays=str(tmp_path / "new.npz"), baseline=str(tmp_path / "old.npz"), horizons=(2,),
+                    results=str(tmp_path / "out")))
+    rows = {r["candidates"]: r for r in json.loads((tmp_path / "out" / "score_horizon.json").read_text())["rows"]}
+    assert rows["all"]["selection_gain"] == pytest.approx(0.4)  # picks 0.5 and 0.3
+    assert rows["all"]["over_baseline"] == pytest.approx(((0.5 - 0.2) + (0.3 - 0.0)) / 2)
+    assert rows["policy_samples"]["over_baseline"] == pytest.approx(((0.1 - 0.2) + (0.3 - 0.0)) / 2)
+    np.savez(tmp_path / "other.npz", gain=gain[:1], source=source[:1], imagined_consecutive=old[:1])
+    with pytest.raises(ValueError, match="not the same probe states"):
+        sh.main(sh.Args(from_arrays=str(tmp_path / "new.npz"), baseline=str(tmp_path / "other.npz"), horizons=(2,),
+                        results=str(tmp_path / "out")))
+    with pytest.raises(ValueError, match="horizons: expected values in 1..2"):
+        sh.main(sh.Args(from_arrays=str(tmp_path / "new.npz"), horizons=(3,), results=str(tmp_path / "out")))
+
+
 @pytest.mark.slow  # ~230 s of CPU compilation (the probe program again); test_probe covers clip_scores
 def test_score_horizon_runs_on_the_tiny_preset(tmp_path):
     from dreamsteer_jax.bundle import save_random_bundle
