@@ -20,7 +20,9 @@ argmax, averaged over states, among all candidates and among the policy samples 
 share of primitives picked and, paired state by state, the gain over the first policy sample
 (``over_policy`` +- ``over_policy_se``: does the rule beat no steering?). Baselines in the
 summary: the first policy sample (no steering), the best candidate (the ceiling), the mean
-candidate (random), the best policy sample.
+candidate (random), the best policy sample; and how well the pipeline's score (consecutive,
+k = H) ranks one state's candidates as their true gains do (``within_state_spearman``, per kind of
+frames, over the policy samples and over all candidates).
 Writes results/score_horizon.json (+ .md) and the per-state arrays the rows come from
 (``gain``, ``source`` [S, C] and ``<frames>_<rule>`` [S, C, H] per-step scores) to
 results/score_horizon_arrays.npz, so other rules can be tried on them without probing again
@@ -86,6 +88,18 @@ def selection_rows(gain, source, scores: dict, horizons, baseline: dict | None =
                     row |= {"over_baseline": float(diff.mean()), "over_baseline_se": standard_error(diff)}
                 rows.append(row | {"n": int(gain.shape[0])})
     return rows
+
+
+def score_gain_agreement(gain, source, scores: dict, h: int) -> dict:
+    """Within-state Spearman (``eval.probe.within_state_spearman``) of the pipeline's score
+    (consecutive, k = H) with the true gain, per kind of frames, over the policy samples and over
+    all candidates. Keys ``"<frames>/<pool>"``, values ``{mean, se, n}``."""
+    from dreamsteer_jax.eval.probe import candidate_subset, within_state_spearman
+
+    pools = {"policy_samples": candidate_subset(source, None, primitives=False),
+             "all": candidate_subset(source, None, primitives=True)}
+    return {f"{frames}/{pool}": within_state_spearman(per_step[:, :, :h].sum(-1), gain, mask)
+            for (frames, rule), per_step in scores.items() if rule == "consecutive" for pool, mask in pools.items()}
 
 
 def read_arrays(path: str) -> dict:
@@ -163,7 +177,8 @@ def main(args: Args) -> None:
     summary = {"policy_first_sample": float(gain[:, 0].mean()), "best": float(gain.max(1).mean()),
                "random": float(gain.mean()),
                "best_policy_sample": selection(gain, source, policy_sample_argmax(gain, source))["selection_gain"],
-               "states": int(gain.shape[0]), "candidates": int(gain.shape[1]), "horizon": h}
+               "states": int(gain.shape[0]), "candidates": int(gain.shape[1]), "horizon": h,
+               "within_state_spearman": score_gain_agreement(gain, source, res, h)}
     cols = ["frames", "rule", "k", "candidates", "selection_gain", "se", "over_policy", "over_policy_se",
             *(["over_baseline", "over_baseline_se"] if baseline else []), "primitive_rate", "n"]
     write_results("score_horizon", rows, summary,

@@ -526,6 +526,9 @@ def test_score_horizon_from_arrays_and_paired_baseline(tmp_path):
     assert rows["all"]["selection_gain"] == pytest.approx(0.4)  # picks 0.5 and 0.3
     assert rows["all"]["over_baseline"] == pytest.approx(((0.5 - 0.2) + (0.3 - 0.0)) / 2)
     assert rows["policy_samples"]["over_baseline"] == pytest.approx(((0.1 - 0.2) + (0.3 - 0.0)) / 2)
+    agree = json.loads((tmp_path / "out" / "score_horizon.json").read_text())["summary"]["within_state_spearman"]
+    assert agree["imagined/all"]["mean"] == pytest.approx((np.sqrt(3) / 2 + 1) / 2)  # ties rank 1.5, 1.5
+    assert agree["imagined/policy_samples"]["n"] == 1  # state 0's two samples score alike: no ranking
     np.savez(tmp_path / "other.npz", gain=gain[:1], source=source[:1], imagined_consecutive=old[:1])
     with pytest.raises(ValueError, match="not the same probe states"):
         sh.main(sh.Args(from_arrays=str(tmp_path / "new.npz"), baseline=str(tmp_path / "other.npz"), horizons=(2,),
