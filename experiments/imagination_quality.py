@@ -34,10 +34,12 @@ class Args:
     batch: int = 64
     seed: int = 0
     results: str = "results"
-    videos: int = 4  # candidates shown in wm_rollouts.gif
+    videos: int = 4  # candidates shown in wm_rollouts.gif (0: no video)
 
 
 def main(args: Args) -> None:
+    if args.videos < 0:
+        raise ValueError(f"Args.videos: expected >= 0 candidates (0: no video), got {args.videos}")
     import jax
     import jax.numpy as jnp
     import numpy as np
@@ -118,7 +120,8 @@ def main(args: Args) -> None:
         print(rr, flush=True)
     try:  # pictures last: every figure above is already written if a plotting package is missing
         _plot(rows, f"{args.results}/wm_quality.png")
-        _video(res, args.videos, f"{args.results}/wm_rollouts.gif")
+        if args.videos > 0:
+            _video(res, args.videos, f"{args.results}/wm_rollouts.gif")
     except ImportError as e:
         print(f"skipped the plot / video: {e}", flush=True)
 

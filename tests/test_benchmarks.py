@@ -329,6 +329,12 @@ def test_proposal_probe_runs_on_the_tiny_preset(tmp_path):
     assert [r["value"] for r in rerun] == pytest.approx([r["value"] for r in data["rows"]])
 
 
+def test_imagination_quality_refuses_a_negative_video_count_before_probing():
+    iq = load_script("experiments/imagination_quality.py")
+    with pytest.raises(ValueError, match="Args.videos: expected >= 0"):
+        iq.main(iq.Args(checkpoints="/nonexistent", videos=-1))
+
+
 def test_action_sensitivity_separates_a_faithful_from_an_action_blind_model():
     iq = load_script("experiments/imagination_quality.py")
     rng = np.random.default_rng(0)
