@@ -105,13 +105,12 @@ def readout_rows(test: dict, scores: dict) -> list[dict]:
     """Rows per (frames, score, candidates): within-state Spearman with the gain and the selection
     lift of the argmax, on the probe outputs ``test`` (``gain``, ``source`` [S, C]); ``scores`` maps
     (frames, score name) to [S, C]."""
-    from dreamsteer_jax.eval.probe import candidate_subset, masked_argmax, selection, within_state_spearman
+    from dreamsteer_jax.eval.probe import candidate_pools, masked_argmax, selection, within_state_spearman
 
     gain, source = test["gain"], test["source"]
     rows = []
     for (frames, name), s in scores.items():
-        for cands, primitives in (("all", True), ("policy_samples", False)):
-            mask = candidate_subset(source, None, primitives)
+        for cands, mask in candidate_pools(source).items():
             rho = within_state_spearman(s, gain, mask)
             rows.append({"frames": frames, "score": name, "candidates": cands, "spearman": rho["mean"],
                          "spearman_se": rho["se"], "spearman_n": rho["n"],
@@ -176,15 +175,15 @@ def main(args: Args) -> None:
 
 def _report(args: Args, train: dict, test: dict, t0: float) -> None:
     """Fits the readouts on ``train``, scores ``test`` (probe arrays) and writes the results file."""
-    from dreamsteer_jax.eval.probe import candidate_subset
+    from dreamsteer_jax.eval.probe import candidate_pools
     from dreamsteer_jax.eval.report import markdown_table, run_meta, write_results
 
     scores, chosen = {}, {}
     for frames in FRAMES:
         x = train[f"features_{frames}"]
         scores[frames, "critic"] = test[f"score_{frames}"]
-        for name, primitives in (("readout", True), ("readout_policy", False)):
-            mask = candidate_subset(train["source"], None, primitives)
+        pools = candidate_pools(train["source"])
+        for name, mask in (("readout", pools["all"]), ("readout_policy", pools["policy_samples"])):
             ridge, cv = choose_ridge(x, train["gain"], args.ridges, mask, seed=args.seed)
             scores[frames, name] = test[f"features_{frames}"] @ fit_ridge(x, train["gain"], ridge, mask)
             chosen[f"{frames}/{name}"] = {"ridge": ridge, "cv_spearman": cv}

@@ -74,14 +74,12 @@ def rank_agreement(res: dict) -> dict:
     decide selection: the value on true frames against the true gain (value error), imagination's
     score against the true frames' (world-model error) and against the gain (both), over the policy
     samples and over all candidates. Keys ``"<a>~<b>/<pool>"``, values ``{mean, se, n}``."""
-    from dreamsteer_jax.eval.probe import candidate_subset, within_state_spearman
+    from dreamsteer_jax.eval.probe import candidate_pools, within_state_spearman
 
     pairs = {"real~gain": ("score_real", "gain"), "imagined~real": ("score_imagined", "score_real"),
              "imagined~gain": ("score_imagined", "gain")}
-    pools = {"policy_samples": candidate_subset(res["source"], None, primitives=False),
-             "all": candidate_subset(res["source"], None, primitives=True)}
     return {f"{name}/{pool}": within_state_spearman(res[a], res[b], mask)
-            for name, (a, b) in pairs.items() for pool, mask in pools.items()}
+            for name, (a, b) in pairs.items() for pool, mask in candidate_pools(res["source"]).items()}
 
 
 def main(args: Args) -> None:

@@ -61,31 +61,34 @@ class Args:
     baseline: str | None = None  # a score_horizon_arrays.npz of another bundle on the same states
 
 
-def _picks(per_step, source, rule: str, k: int) -> dict:
-    """The candidate each state picks [S], among all and among the policy samples, by ``rule`` at k."""
-    from dreamsteer_jax.eval.probe import policy_sample_argmax
+def rule_score(per_step, rule: str, k: int):
+    """A candidate's score [S, C] by ``rule`` at ``k`` frames from its per-step scores [S, C, H]."""
+    return per_step[:, :, :k].sum(-1) if rule == "consecutive" else per_step[:, :, k - 1]  # anchored, cross
 
-    s = per_step[:, :, :k].sum(-1) if rule == "consecutive" else per_step[:, :, k - 1]  # anchored, cross
-    return {"all": s.argmax(1), "policy_samples": policy_sample_argmax(s, source)}
+
+def _picks(per_step, source, rule: str, k: int) -> dict:
+    """The candidate each state picks [S] in each pool (``eval.probe.candidate_pools``), by ``rule`` at k."""
+    from dreamsteer_jax.eval.probe import candidate_pools, masked_argmax
+
+    s = rule_score(per_step, rule, k)
+    return {pool: masked_argmax(s, mask) for pool, mask in candidate_pools(source).items()}
 
 
 def selection_rows(gain, source, scores: dict, horizons, baseline: dict | None = None) -> list[dict]:
     """Rows of selection gain per (frames, rule, k, candidates). ``gain`` [S, C], ``source`` [S, C],
-    ``scores[(frames, rule)]`` [S, C, H] per-step pair scores. With ``baseline`` (the same keys, another
+    ``scores[(frames, rule)]`` [S, C, H] per-step pair scores. With ``baseline`` (``read_arrays`` of another
     bundle's scores of the same states' candidates), each row also has the gain of its pick over the
     baseline's pick, paired state by state (``over_baseline`` +- ``over_baseline_se``)."""
-    from dreamsteer_jax.eval.probe import selection, standard_error
+    from dreamsteer_jax.eval.probe import paired_lift, selection
 
     rows = []
-    idx = np.arange(gain.shape[0])
     for (frames, rule), per_step in scores.items():
         for k in horizons:
             base = _picks(baseline[frames, rule], source, rule, k) if baseline is not None else {}
             for cands, pick in _picks(per_step, source, rule, k).items():
                 row = {"frames": frames, "rule": rule, "k": int(k), "candidates": cands, **selection(gain, source, pick)}
                 if baseline is not None:
-                    diff = gain[idx, pick] - gain[idx, base[cands]]
-                    row |= {"over_baseline": float(diff.mean()), "over_baseline_se": standard_error(diff)}
+                    row["over_baseline"], row["over_baseline_se"] = paired_lift(gain, pick, base[cands])
                 rows.append(row | {"n": int(gain.shape[0])})
     return rows
 
@@ -94,12 +97,11 @@ def score_gain_agreement(gain, source, scores: dict, h: int) -> dict:
     """Within-state Spearman (``eval.probe.within_state_spearman``) of the pipeline's score
     (consecutive, k = H) with the true gain, per kind of frames, over the policy samples and over
     all candidates. Keys ``"<frames>/<pool>"``, values ``{mean, se, n}``."""
-    from dreamsteer_jax.eval.probe import candidate_subset, within_state_spearman
+    from dreamsteer_jax.eval.probe import candidate_pools, within_state_spearman
 
-    pools = {"policy_samples": candidate_subset(source, None, primitives=False),
-             "all": candidate_subset(source, None, primitives=True)}
-    return {f"{frames}/{pool}": within_state_spearman(per_step[:, :, :h].sum(-1), gain, mask)
-            for (frames, rule), per_step in scores.items() if rule == "consecutive" for pool, mask in pools.items()}
+    return {f"{frames}/{pool}": within_state_spearman(rule_score(per_step, rule, h), gain, mask)
+            for (frames, rule), per_step in scores.items() if rule == "consecutive"
+            for pool, mask in candidate_pools(source).items()}
 
 
 def read_arrays(path: str) -> dict:
@@ -172,8 +174,7 @@ def main(args: Args) -> None:
     if baseline is not None:
         check_baseline(baseline, res, args.baseline)
     gain, source = res.pop("gain"), res.pop("source")
-    rows = selection_rows(gain, source, res, args.horizons,
-                          {k: v for k, v in baseline.items() if isinstance(k, tuple)} if baseline else None)
+    rows = selection_rows(gain, source, res, args.horizons, baseline)
     summary = {"policy_first_sample": float(gain[:, 0].mean()), "best": float(gain.max(1).mean()),
                "random": float(gain.mean()),
                "best_policy_sample": selection(gain, source, policy_sample_argmax(gain, source))["selection_gain"],

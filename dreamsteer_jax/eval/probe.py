@@ -140,10 +140,18 @@ def selection(gain: np.ndarray, source: np.ndarray, pick: np.ndarray) -> dict:
     gain over the unsteered pick, the first policy sample (slot 0), paired state by state
     (``over_policy``, ``over_policy_se``): the figure that says whether a selector beats no steering."""
     picked = gain[np.arange(gain.shape[0]), pick]
-    lift = picked - gain[:, 0]
+    lift, lift_se = paired_lift(gain, pick, np.zeros_like(pick))
     return {"selection_gain": float(picked.mean()), "se": standard_error(picked),
             "primitive_rate": float((source[np.arange(gain.shape[0]), pick] >= SOURCE_PRIMITIVE).mean()),
-            "over_policy": float(lift.mean()), "over_policy_se": standard_error(lift)}
+            "over_policy": lift, "over_policy_se": lift_se}
+
+
+def paired_lift(gain: np.ndarray, pick: np.ndarray, reference: np.ndarray) -> tuple[float, float]:
+    """Mean and standard error over states of the gain [S, C] of ``pick`` [S] minus that of
+    ``reference`` [S], state by state (another selector's or another bundle's pick)."""
+    idx = np.arange(gain.shape[0])
+    diff = gain[idx, pick] - gain[idx, reference]
+    return float(diff.mean()), standard_error(diff)
 
 
 def standard_error(x: np.ndarray) -> float:
@@ -177,6 +185,13 @@ def candidate_subset(source: np.ndarray, k: int | None, primitives: bool) -> np.
     is_policy = source < SOURCE_PRIMITIVE
     keep = is_policy if k is None else is_policy & (source < k)
     return keep | (~is_policy & primitives)
+
+
+def candidate_pools(source: np.ndarray) -> dict[str, np.ndarray]:
+    """The two candidate pools every probe reports, as masks [S, C]: ``all`` (policy samples and
+    primitives: ``full``) and ``policy_samples`` (``policy+steer``)."""
+    return {"all": candidate_subset(source, None, primitives=True),
+            "policy_samples": candidate_subset(source, None, primitives=False)}
 
 
 def masked_argmax(score: np.ndarray, mask: np.ndarray) -> np.ndarray:
