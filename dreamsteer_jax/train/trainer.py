@@ -441,6 +441,7 @@ def fit(
     t_begin = t_last
     deadline = None if cfg.time_limit_s is None else t_begin + cfg.time_limit_s
     window: list[dict] = []  # device metric dicts since the last logged row (no host sync per step)
+    in_flight: dict | None = None  # the previous update's metrics, not yet waited for
     try:
         step = start
         while step < end:
@@ -465,6 +466,12 @@ def fit(
             compiled.add(name)
             if sync_each_step:
                 metrics["loss"].block_until_ready()
+            elif in_flight is not None:
+                # At most one update queued behind the running one: the device never waits for the
+                # host, while the bar, the steps/s and the time limit count finished updates (an
+                # unbounded queue let the CPU bar stall at each logged step and the limit overrun).
+                in_flight["loss"].block_until_ready()
+            in_flight = metrics
             if cfg.nonfinite == "raise" and float(metrics["nonfinite"]):
                 raise NonFiniteError(_nonfinite_message(step, name, {k: float(v) for k, v in jax.device_get(metrics).items()}))
             window.append(metrics)
