@@ -104,7 +104,7 @@ _TRAIN = {
         policy=_tc(steps=4000, batch_size=64, lr=3e-4, warmup_steps=200, log_every=50, ckpt_every=1000,
                    ema_decay=0.999),
         value=_tc(steps=2500, batch_size=64, lr=3e-4, warmup_steps=100, log_every=50, ckpt_every=1000),
-        wm_loss=wm_losses.WMLossConfig(h_rollout=4, tf_only_steps=800, ramp_steps=800, max_open_loop_fraction=0.5),
+        wm_loss=wm_losses.PRESETS["sim"],
         wm_window=8,
         policy_scenes=8192, policy_scene_batch=32,  # the shipped policy's (results/cpu/README.md)
     ),

@@ -57,7 +57,8 @@ class WMLossConfig:
 
 PRESETS: dict[str, WMLossConfig] = {
     "tiny": WMLossConfig(h_rollout=4, tf_only_steps=4, ramp_steps=8, max_open_loop_fraction=0.5),
-    "sim": WMLossConfig(h_rollout=4, tf_only_steps=3000, ramp_steps=5000, max_open_loop_fraction=0.5),
+    # the shipped sim world model was trained on this one (1,692 steps: half open loop after 1,600)
+    "sim": WMLossConfig(h_rollout=4, tf_only_steps=800, ramp_steps=800, max_open_loop_fraction=0.5),
     "paper": WMLossConfig(h_rollout=4, tf_only_steps=20_000, ramp_steps=40_000, max_open_loop_fraction=0.5),
 }
 
