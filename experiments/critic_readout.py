@@ -179,10 +179,10 @@ def _report(args: Args, train: dict, test: dict, t0: float) -> None:
     from dreamsteer_jax.eval.report import markdown_table, run_meta, write_results
 
     scores, chosen = {}, {}
+    pools = candidate_pools(train["source"])
     for frames in FRAMES:
         x = train[f"features_{frames}"]
         scores[frames, "critic"] = test[f"score_{frames}"]
-        pools = candidate_pools(train["source"])
         for name, mask in (("readout", pools["all"]), ("readout_policy", pools["policy_samples"])):
             ridge, cv = choose_ridge(x, train["gain"], args.ridges, mask, seed=args.seed)
             scores[frames, name] = test[f"features_{frames}"] @ fit_ridge(x, train["gain"], ridge, mask)
