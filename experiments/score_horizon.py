@@ -22,7 +22,8 @@ share of primitives picked and, paired state by state, the gain over the first p
 summary: the first policy sample (no steering), the best candidate (the ceiling), the mean
 candidate (random), the best policy sample; and how well the pipeline's score (consecutive,
 k = H) ranks one state's candidates as their true gains do (``within_state_spearman``, per kind of
-frames, over the policy samples and over all candidates).
+frames, over the policy samples and over all candidates), and how well that score on imagined
+clips ranks the candidates as the same score on their true clips does (``imagined_real_spearman``).
 Writes results/score_horizon.json (+ .md) and the per-state arrays the rows come from
 (``gain``, ``source`` [S, C] and ``<frames>_<rule>`` [S, C, H] per-step scores) to
 results/score_horizon_arrays.npz, so other rules can be tried on them without probing again
@@ -104,6 +105,19 @@ def score_gain_agreement(gain, source, scores: dict, h: int) -> dict:
             for pool, mask in candidate_pools(source).items()}
 
 
+def imagined_real_agreement(source, scores: dict, h: int) -> dict:
+    """Within-state Spearman of the pipeline's score (consecutive, k = H) on imagined clips with the
+    same score on the true simulator's clips of the same candidates, per pool: does imagination keep
+    the critic's ranking? Keys the pools of ``eval.probe.candidate_pools``, values ``{mean, se, n}``;
+    empty when either kind of frames was not scored."""
+    from dreamsteer_jax.eval.probe import candidate_pools, within_state_spearman
+
+    if not {("imagined", "consecutive"), ("real", "consecutive")} <= set(scores):
+        return {}
+    imagined, real = (rule_score(scores[frames, "consecutive"], "consecutive", h) for frames in ("imagined", "real"))
+    return {pool: within_state_spearman(imagined, real, mask) for pool, mask in candidate_pools(source).items()}
+
+
 def read_arrays(path: str) -> dict:
     """A score_horizon_arrays.npz as ``{"gain", "source", (frames, rule): [S, C, H]}``."""
     with np.load(path) as f:
@@ -179,7 +193,8 @@ def main(args: Args) -> None:
                "random": float(gain.mean()),
                "best_policy_sample": selection(gain, source, policy_sample_argmax(gain, source))["selection_gain"],
                "states": int(gain.shape[0]), "candidates": int(gain.shape[1]), "horizon": h,
-               "within_state_spearman": score_gain_agreement(gain, source, res, h)}
+               "within_state_spearman": score_gain_agreement(gain, source, res, h),
+               "imagined_real_spearman": imagined_real_agreement(source, res, h)}
     cols = ["frames", "rule", "k", "candidates", "selection_gain", "se", "over_policy", "over_policy_se",
             *(["over_baseline", "over_baseline_se"] if baseline else []), "primitive_rate", "n"]
     write_results("score_horizon", rows, summary,

@@ -524,17 +524,23 @@ def test_score_horizon_from_arrays_and_paired_baseline(tmp_path):
     # per-step scores [S=2, C=3, H=2]; the new bundle picks candidate 2 then 0, the baseline 1 then 1
     new = np.array([[[0, 0], [0, 0], [1, 1]], [[1, 1], [0, 0], [0, 0]]], float)
     old = np.array([[[0, 0], [1, 1], [0, 0]], [[0, 0], [1, 1], [0, 0]]], float)
-    np.savez(tmp_path / "new.npz", gain=gain, source=source, imagined_consecutive=new)
-    np.savez(tmp_path / "old.npz", gain=gain, source=source, imagined_consecutive=old)
+    real = np.array([[[0, 0], [1, 0], [2, 0]], [[0, 0], [1, 1], [0, 0]]], float)  # ranks 0 < 1 < 2, then 1 top
+    np.savez(tmp_path / "new.npz", gain=gain, source=source, imagined_consecutive=new, real_consecutive=real)
+    np.savez(tmp_path / "old.npz", gain=gain, source=source, imagined_consecutive=old, real_consecutive=real)
     sh.main(sh.Args(from_arrays=str(tmp_path / "new.npz"), baseline=str(tmp_path / "old.npz"), horizons=(2,),
                     results=str(tmp_path / "out")))
-    rows = {r["candidates"]: r for r in json.loads((tmp_path / "out" / "score_horizon.json").read_text())["rows"]}
+    rows = {r["candidates"]: r for r in json.loads((tmp_path / "out" / "score_horizon.json").read_text())["rows"]
+            if r["frames"] == "imagined"}
     assert rows["all"]["selection_gain"] == pytest.approx(0.4)  # picks 0.5 and 0.3
     assert rows["all"]["over_baseline"] == pytest.approx(((0.5 - 0.2) + (0.3 - 0.0)) / 2)
     assert rows["policy_samples"]["over_baseline"] == pytest.approx(((0.1 - 0.2) + (0.3 - 0.0)) / 2)
     agree = json.loads((tmp_path / "out" / "score_horizon.json").read_text())["summary"]["within_state_spearman"]
     assert agree["imagined/all"]["mean"] == pytest.approx((np.sqrt(3) / 2 + 1) / 2)  # ties rank 1.5, 1.5
     assert agree["imagined/policy_samples"]["n"] == 1  # state 0's two samples score alike: no ranking
+    im_real = json.loads((tmp_path / "out" / "score_horizon.json").read_text())["summary"]["imagined_real_spearman"]
+    # state 0: imagined (0, 0, 2) against real (0, 1, 2) -> sqrt(3)/2; state 1: (2, 0, 0) against (0, 2, 0) -> -1/2
+    assert im_real["all"]["mean"] == pytest.approx((np.sqrt(3) / 2 - 0.5) / 2)
+    assert im_real["policy_samples"]["n"] == 1  # state 0's imagined samples tie again
     np.savez(tmp_path / "other.npz", gain=gain[:1], source=source[:1], imagined_consecutive=old[:1])
     with pytest.raises(ValueError, match="not the same probe states"):
         sh.main(sh.Args(from_arrays=str(tmp_path / "new.npz"), baseline=str(tmp_path / "other.npz"), horizons=(2,),
