@@ -529,15 +529,15 @@ def test_score_horizon_from_arrays_and_paired_baseline(tmp_path):
     np.savez(tmp_path / "old.npz", gain=gain, source=source, imagined_consecutive=old, real_consecutive=real)
     sh.main(sh.Args(from_arrays=str(tmp_path / "new.npz"), baseline=str(tmp_path / "old.npz"), horizons=(2,),
                     results=str(tmp_path / "out")))
-    rows = {r["candidates"]: r for r in json.loads((tmp_path / "out" / "score_horizon.json").read_text())["rows"]
-            if r["frames"] == "imagined"}
+    out = json.loads((tmp_path / "out" / "score_horizon.json").read_text())
+    rows = {r["candidates"]: r for r in out["rows"] if r["frames"] == "imagined"}
     assert rows["all"]["selection_gain"] == pytest.approx(0.4)  # picks 0.5 and 0.3
     assert rows["all"]["over_baseline"] == pytest.approx(((0.5 - 0.2) + (0.3 - 0.0)) / 2)
     assert rows["policy_samples"]["over_baseline"] == pytest.approx(((0.1 - 0.2) + (0.3 - 0.0)) / 2)
-    agree = json.loads((tmp_path / "out" / "score_horizon.json").read_text())["summary"]["within_state_spearman"]
+    agree = out["summary"]["within_state_spearman"]
     assert agree["imagined/all"]["mean"] == pytest.approx((np.sqrt(3) / 2 + 1) / 2)  # ties rank 1.5, 1.5
     assert agree["imagined/policy_samples"]["n"] == 1  # state 0's two samples score alike: no ranking
-    im_real = json.loads((tmp_path / "out" / "score_horizon.json").read_text())["summary"]["imagined_real_spearman"]
+    im_real = out["summary"]["imagined_real_spearman"]
     # state 0: imagined (0, 0, 2) against real (0, 1, 2) -> sqrt(3)/2; state 1: (2, 0, 0) against (0, 2, 0) -> -1/2
     assert im_real["all"]["mean"] == pytest.approx((np.sqrt(3) / 2 - 0.5) / 2)
     assert im_real["policy_samples"]["n"] == 1  # state 0's imagined samples tie again
