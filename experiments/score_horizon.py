@@ -94,28 +94,33 @@ def selection_rows(gain, source, scores: dict, horizons, baseline: dict | None =
     return rows
 
 
-def score_gain_agreement(gain, source, scores: dict, h: int) -> dict:
+def pipeline_scores(scores: dict, h: int) -> dict:
+    """The pipeline's score (consecutive, k = H) [S, C] per kind of frames scored."""
+    return {frames: rule_score(per_step, rule, h) for (frames, rule), per_step in scores.items()
+            if rule == "consecutive"}
+
+
+def score_gain_agreement(gain, source, pipeline: dict) -> dict:
     """Within-state Spearman (``eval.probe.within_state_spearman``) of the pipeline's score
-    (consecutive, k = H) with the true gain, per kind of frames, over the policy samples and over
+    (``pipeline_scores``) with the true gain, per kind of frames, over the policy samples and over
     all candidates. Keys ``"<frames>/<pool>"``, values ``{mean, se, n}``."""
     from dreamsteer_jax.eval.probe import candidate_pools, within_state_spearman
 
-    return {f"{frames}/{pool}": within_state_spearman(rule_score(per_step, rule, h), gain, mask)
-            for (frames, rule), per_step in scores.items() if rule == "consecutive"
-            for pool, mask in candidate_pools(source).items()}
+    return {f"{frames}/{pool}": within_state_spearman(score, gain, mask)
+            for frames, score in pipeline.items() for pool, mask in candidate_pools(source).items()}
 
 
-def imagined_real_agreement(source, scores: dict, h: int) -> dict:
-    """Within-state Spearman of the pipeline's score (consecutive, k = H) on imagined clips with the
+def imagined_real_agreement(source, pipeline: dict) -> dict:
+    """Within-state Spearman of the pipeline's score (``pipeline_scores``) on imagined clips with the
     same score on the true simulator's clips of the same candidates, per pool: does imagination keep
     the critic's ranking? Keys the pools of ``eval.probe.candidate_pools``, values ``{mean, se, n}``;
     empty when either kind of frames was not scored."""
     from dreamsteer_jax.eval.probe import candidate_pools, within_state_spearman
 
-    if not {("imagined", "consecutive"), ("real", "consecutive")} <= set(scores):
+    if not {"imagined", "real"} <= set(pipeline):
         return {}
-    imagined, real = (rule_score(scores[frames, "consecutive"], "consecutive", h) for frames in ("imagined", "real"))
-    return {pool: within_state_spearman(imagined, real, mask) for pool, mask in candidate_pools(source).items()}
+    return {pool: within_state_spearman(pipeline["imagined"], pipeline["real"], mask)
+            for pool, mask in candidate_pools(source).items()}
 
 
 def read_arrays(path: str) -> dict:
@@ -189,12 +194,13 @@ def main(args: Args) -> None:
         check_baseline(baseline, res, args.baseline)
     gain, source = res.pop("gain"), res.pop("source")
     rows = selection_rows(gain, source, res, args.horizons, baseline)
+    pipeline = pipeline_scores(res, h)
     summary = {"policy_first_sample": float(gain[:, 0].mean()), "best": float(gain.max(1).mean()),
                "random": float(gain.mean()),
                "best_policy_sample": selection(gain, source, policy_sample_argmax(gain, source))["selection_gain"],
                "states": int(gain.shape[0]), "candidates": int(gain.shape[1]), "horizon": h,
-               "within_state_spearman": score_gain_agreement(gain, source, res, h),
-               "imagined_real_spearman": imagined_real_agreement(source, res, h)}
+               "within_state_spearman": score_gain_agreement(gain, source, pipeline),
+               "imagined_real_spearman": imagined_real_agreement(source, pipeline)}
     cols = ["frames", "rule", "k", "candidates", "selection_gain", "se", "over_policy", "over_policy_se",
             *(["over_baseline", "over_baseline_se"] if baseline else []), "primitive_rate", "n"]
     write_results("score_horizon", rows, summary,
