@@ -148,16 +148,19 @@ def run_views(args: Args, views: int, save=lambda rows, info: None) -> tuple[lis
         "sequential": lambda: [single(params, z0, ctl, view_mask) for ctl in seq_ctl],
     }
 
-    rows, outs = [], {}
-    ref = None
+    rows = []
+    # every variant (torch included) is checked against the cached output, whichever variants run
+    t0 = time.perf_counter()
+    ref = np.asarray(sync(fns["cached"]()).astype(jnp.float32))
+    first_cached = time.perf_counter() - t0 + compile_cached
     info = {"views": views, "tokens_per_frame": cfg.num_tokens, "params": wm.param_count(cfg), "floor_ms": floor_ms,
             "attention": args.attention, "unroll": args.unroll,
-            "gflop": {k: v / 1e9 for k, v in flops.items()}, "hlo_cached": hlo_stats(hlo)}
+            "gflop": {k: v / 1e9 for k, v in flops.items()}, "hlo_cached": hlo_stats(hlo),
+            "max_abs_output": float(np.max(np.abs(ref)))}
     print(f"cached HLO: {info['hlo_cached']}", flush=True)
     for variant in args.variants:  # in the order given (gpu_bench puts the slow recompute last)
         if variant == "torch":
-            row, note = _torch_variant(args, cfg, params, z0, full, view_mask, outs.get("cached"), flops["cached"],
-                                       floor_ms, views)
+            row, note = _torch_variant(args, cfg, params, z0, full, view_mask, ref, flops["cached"], floor_ms, views)
             info["torch"] = note
             if row is not None:
                 rows.append(row)
@@ -168,21 +171,17 @@ def run_views(args: Args, views: int, save=lambda rows, info: None) -> tuple[lis
         t0 = time.perf_counter()
         out = fns[variant]()
         sync(out)
-        first = time.perf_counter() - t0 + (compile_cached if variant == "cached" else 0.0)
-        out = jnp.stack(out) if variant == "sequential" else out
-        outs[variant] = np.asarray(out.astype(jnp.float32))
-        if ref is None:
-            ref = outs[variant]
+        first = first_cached if variant == "cached" else time.perf_counter() - t0
+        out = np.asarray((jnp.stack(out) if variant == "sequential" else out).astype(jnp.float32))
         times = time_calls(fns[variant], args.calls, args.warmup, sync)
         if variant == "cached" and args.profile:
             info["profile_cached"] = profile_calls(fns[variant], sync, Path(args.profile) / f"cached_{views}view",
                                                    flops["cached"])
         rows.append(_row(variant, views, times, flops.get(variant, flops["cached"]), floor_ms, args, first))
-        rows[-1]["max_abs_diff_vs_first"] = float(np.max(np.abs(outs[variant] - ref)))
+        rows[-1]["max_abs_diff_vs_cached"] = float(np.max(np.abs(out - ref)))
         print(f"{variant:>10}: median {rows[-1]['median_ms']:.2f} ms, p90 {rows[-1]['p90_ms']:.2f} ms, "
-              f"{rows[-1]['tflops']:.4g} TFLOP/s, first call {first:.1f} s, max |diff| vs {args.variants[0]} "
-              f"{rows[-1]['max_abs_diff_vs_first']:.3g}", flush=True)
-        info["max_abs_output"] = float(np.max(np.abs(ref)))
+              f"{rows[-1]['tflops']:.4g} TFLOP/s, first call {first:.1f} s, max |diff| vs cached "
+              f"{rows[-1]['max_abs_diff_vs_cached']:.3g}", flush=True)
         save(rows, info)
     return rows, info
 

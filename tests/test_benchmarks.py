@@ -37,8 +37,9 @@ def read(results: Path, name: str, row_keys=("variant", "median_ms", "calls")) -
 
 def test_steer_latency_variants_agree(tmp_path):
     sl = load_script("benchmarks/steer_latency.py")
+    # cached not first: every variant's difference is still taken against the cached output
     args = sl.Args(preset="tiny", views=(2,), candidates=3, horizon=4, calls=1, warmup=0, dtype="float32",
-                   variants=("cached", "recompute", "sequential"), results=str(tmp_path))
+                   variants=("recompute", "cached", "sequential"), results=str(tmp_path))
     sl.main(args)
     data = read(tmp_path, "steer_latency")
     rows = data["rows"]
@@ -46,7 +47,7 @@ def test_steer_latency_variants_agree(tmp_path):
     for r in rows:
         assert set(sl.VARIANTS) >= {r["variant"]} and r["p90_ms"] >= 0 and r["tflops"] > 0
         scale = next(i["max_abs_output"] for i in data["summary"]["per_views"] if i["views"] == r["views"])
-        assert r["max_abs_diff_vs_first"] <= 1e-4 * max(scale, 1.0), r
+        assert r["max_abs_diff_vs_cached"] <= 1e-4 * max(scale, 1.0), r
     assert set(data["summary"]["floor_ms"]) == {"2"}
 
 
