@@ -55,6 +55,9 @@ class Args:
     torch_mode: str | None = None  # torch.compile mode (None = default; e.g. "max-autotune-no-cudagraphs")
     # lax.scan unroll of the cached rollout's H steps (SteerConfig.rollout_unroll; >= H: no loop)
     unroll: int = 1
+    # the cached rollout's H steps as this many scans, each attending only the filled KV-ring slots
+    # (WorldModel._imagine; 1: one scan reading every slot at every step)
+    ring_segments: int = 1
     dump_hlo: bool = False  # write the cached variant's optimised HLO next to the results
     profile: str | None = None  # folder for a jax.profiler trace of 3 cached calls per view count (summarised
     # into the results by benchmarks/trace_summary.py: kernels, idle fraction, time by kernel category)
@@ -128,7 +131,8 @@ def run_views(args: Args, views: int, save=lambda rows, info: None) -> tuple[lis
 
     # the cached variant is compiled ahead of time so that its optimised HLO can be inspected
     t0 = time.perf_counter()
-    cached = jax.jit(functools.partial(wm.rollout_candidates, unroll=args.unroll)).lower(
+    cached = jax.jit(functools.partial(wm.rollout_candidates, unroll=args.unroll,
+                                       ring_segments=args.ring_segments)).lower(
         params, z0, ctx, chunks, view_mask).compile()
     compile_cached = time.perf_counter() - t0
     hlo = cached.as_text()
@@ -154,7 +158,7 @@ def run_views(args: Args, views: int, save=lambda rows, info: None) -> tuple[lis
     ref = np.asarray(sync(fns["cached"]()).astype(jnp.float32))
     first_cached = time.perf_counter() - t0 + compile_cached
     info = {"views": views, "tokens_per_frame": cfg.num_tokens, "params": wm.param_count(cfg), "floor_ms": floor_ms,
-            "attention": args.attention, "unroll": args.unroll,
+            "attention": args.attention, "unroll": args.unroll, "ring_segments": args.ring_segments,
             "gflop": {k: v / 1e9 for k, v in flops.items()}, "hlo_cached": hlo_stats(hlo),
             "max_abs_output": float(np.max(np.abs(ref)))}
     print(f"cached HLO: {info['hlo_cached']}", flush=True)

@@ -161,6 +161,21 @@ def test_vmap_over_candidates_equals_loop(params, fns, seed):
         np.testing.assert_allclose(unrolled, shared, rtol=1e-5, atol=1e-5)
 
 
+@pytest.mark.parametrize("tctx,h,segments", [(1, 5, 2), (3, 8, 3)])  # the second wraps the 8-slot ring
+def test_ring_segments_read_only_filled_slots_and_compute_the_same(params, tctx, h, segments):
+    # steer_latency --ring-segments: scans that attend only the filled ring slots equal one scan
+    z = latents(tctx, 7)
+    base = controls(tctx - 1 + h, tctx, seed=7)
+    chunks = jnp.stack([base["actions"][tctx - 1 :] * s for s in (1.0, -0.5)])
+    ctx = dict(base, actions=base["actions"][: tctx - 1])
+    one = jax.jit(wm.rollout_candidates)(params, z, ctx, chunks, ALL)
+    split = jax.jit(functools.partial(wm.rollout_candidates, ring_segments=segments))(params, z, ctx, chunks, ALL)
+    np.testing.assert_allclose(split, one, rtol=1e-5, atol=1e-5)
+    lowered = jax.jit(functools.partial(wm.rollout_candidates, ring_segments=segments)).lower(
+        params, z, ctx, chunks, ALL).as_text()
+    assert lowered.count("stablehlo.while") >= segments  # one scan per segment
+
+
 def test_rollout_traces_once(params):
     @jax.jit
     @chex.assert_max_traces(n=1)

@@ -41,6 +41,7 @@ only. Output z_hat[H] are the frames Tctx .. Tctx + H - 1, i.e. after each of th
 from __future__ import annotations
 
 import dataclasses
+import functools
 
 import chex
 import flax.struct
@@ -197,18 +198,21 @@ class Block(nnx.Module):
         """(spatial, temporal) one-matmul Q/K/V kernels for ``visual_decode``."""
         return self.spatial.heads.fused_qkv(), self.temporal.heads.fused_qkv()
 
-    def visual_decode(self, x, t, pos2d, key_mask, cross_kv, ring_k, ring_v, ring_pos, slot, fused=None):
+    def visual_decode(self, x, t, pos2d, key_mask, cross_kv, ring_k, ring_v, ring_pos, slot, fused=None,
+                      width: int | None = None):
         """``visual`` for ONE frame x [N, D] at time ``t`` against a token-major ring
         (ring_k/ring_v [N, S, H, Dh], ring_pos [S] already listing ``t`` at ``slot``): this
         frame's keys/values are written into the ring in place, then attended with it.
-        ``fused``: optional ``fused_qkv()``. Returns (new x, ring_k, ring_v)."""
+        ``fused``: optional ``fused_qkv()``. ``width``: static; attend only the ring's first
+        ``width`` slots (the caller guarantees the others are empty). Returns (new x, ring_k, ring_v)."""
         fs, ft = (None, None) if fused is None else fused
         x = x + self.spatial(self.n_spatial(x)[None], pos2d, key_mask, fs)[0]
         q, k, v = self.temporal.project(self.n_temporal(x)[None], t[None], ft)  # [1, N, H, Dh]
         write = lambda ring, new: jax.lax.dynamic_update_slice_in_dim(  # noqa: E731
             ring, jnp.swapaxes(new, 0, 1).astype(ring.dtype), slot, axis=1)
         ring_k, ring_v = write(ring_k, k), write(ring_v, v)
-        x = x + self.temporal.attend_ring(q[0], t, ring_k, ring_v, ring_pos)
+        w = slice(None, width)
+        x = x + self.temporal.attend_ring(q[0], t, ring_k[:, w], ring_v[:, w], ring_pos[w])
         ck, cv = cross_kv
         x = x + self.cross.attend_kv(self.n_cross_q(x)[None], ck[None], cv[None])[0]
         x = x + self.mlp(self.n_mlp(x))
@@ -348,11 +352,14 @@ class WorldModel(nnx.Module):
     # ------------------------------------------------------- batched imagination (fast path)
 
     def _imagine(self, z_ctx: Float[Array, "Tctx V P Dx"], ctl: Controls, view_mask: Bool[Array, "V"],
-                 unroll: int = 1):
+                 unroll: int = 1, ring_segments: int = 1):
         """Imagines C candidates from one shared context: ``ctl`` holds each candidate's full
         controls (fields [C, Tctx - 1 + H, .], states already imagined). Returns [C, H, V, P, Dx].
         ``unroll``: ``lax.scan``'s unroll of the H steps (>= H: all of them, no loop left in the
-        program; the same result, a longer compile).
+        program; the same result, a longer compile). ``ring_segments``: the H steps run as that
+        many consecutive scans (clipped to [1, H]); the steps of one scan attend only the ring
+        slots filled by its last step, so the early steps do not read empty slots (until the ring
+        wraps). The same result up to summation order; each segment compiles its own step body.
 
         1. Control stream, all candidates and all frames in one pass (it never reads the visual
            stream): per layer, the cross-attention keys/values of every frame.
@@ -412,29 +419,37 @@ class WorldModel(nnx.Module):
         rings = jax.tree.map(lambda r: jnp.broadcast_to(r, (n_cand, *r.shape)), rings)
 
         # 3. the H imagined steps
-        def frame(z, rings, ck, cv, t, slot, ring_pos):  # one candidate, one frame
+        def frame(z, rings, ck, cv, t, slot, ring_pos, width):  # one candidate, one frame
             x = self._embed(z[None], view_mask)[0]
             new = []
             for i, st in enumerate(layer_states):
                 x, rk, rv = nnx.merge(graphdef, st).visual_decode(
-                    x, t, pos2d, key_mask, (ck[i], cv[i]), *rings[i], ring_pos, slot, fused[i])
+                    x, t, pos2d, key_mask, (ck[i], cv[i]), *rings[i], ring_pos, slot, fused[i], width)
                 new.append((rk, rv))
             return self._readout(x[None], z[None], view_mask)[0], new
 
-        def body(carry, xs):
+        def body(width, carry, xs):
             z, rings, ring_pos = carry
             j, ck, cv = xs
             t = (tctx - 1 + j).astype(jnp.int32)
             slot = t % slots
             ring_pos = jax.lax.dynamic_update_index_in_dim(ring_pos, t, slot, 0)
-            z, rings = jax.vmap(frame, in_axes=(0, 0, 0, 0, None, None, None))(z, rings, ck, cv, t, slot, ring_pos)
+            one = functools.partial(frame, width=width)
+            z, rings = jax.vmap(one, in_axes=(0, 0, 0, 0, None, None, None))(z, rings, ck, cv, t, slot, ring_pos)
             return (z, rings, ring_pos), z
 
         step_kv = lambda a: jnp.moveaxis(a[:, :, tctx - 1 :], 2, 0)  # noqa: E731  [H, C, L, A, heads, Dh]
-        z0 = jnp.broadcast_to(z_ctx[-1], (n_cand, *z_ctx.shape[1:]))
-        _, preds = jax.lax.scan(body, (z0, rings, ring_pos),
-                                (jnp.arange(h, dtype=jnp.int32), step_kv(cross_k), step_kv(cross_v)), unroll=unroll)
-        return jnp.swapaxes(preds, 0, 1)
+        xs = (jnp.arange(h, dtype=jnp.int32), step_kv(cross_k), step_kv(cross_v))
+        carry = (jnp.broadcast_to(z_ctx[-1], (n_cand, *z_ctx.shape[1:])), rings, ring_pos)
+        preds = []
+        for seg in np.array_split(np.arange(h), min(max(ring_segments, 1), h)):  # static, a few segments
+            a, b = int(seg[0]), int(seg[-1]) + 1
+            # before the ring wraps, steps 0 .. b-1 and the context fill exactly slots 0 .. tp + b - 1
+            width = min(slots, tp + b)
+            carry, p = jax.lax.scan(functools.partial(body, width), carry, jax.tree.map(lambda x: x[a:b], xs),
+                                    unroll=unroll)
+            preds.append(p)
+        return jnp.swapaxes(jnp.concatenate(preds), 0, 1)
 
     # ----------------------------------------------------------------- public API
 
@@ -496,11 +511,12 @@ class WorldModel(nnx.Module):
         chunks: Float[Array, "C H 7"],
         view_mask: Bool[Array, "V"],
         unroll: int = 1,
+        ring_segments: int = 1,
     ) -> Float[Array, "C H V P Dx"]:
         """``rollout`` for C candidate chunks sharing one context, as one batched computation
         (see ``_imagine``): the context frames are prefilled once, each step is one pass over
         all candidates' frames. ``context_controls``: ``actions`` [Tctx - 1, 7] (past) and
-        state fields [Tctx]. ``unroll``: of the H-step loop (``_imagine``)."""
+        state fields [Tctx]. ``unroll``, ``ring_segments``: of the H-step loop (``_imagine``)."""
         emb = self.embodiment
         self.check_latents(z_context, "z_context")
         self.check_view_mask(view_mask)
@@ -518,7 +534,7 @@ class WorldModel(nnx.Module):
                 context_controls[emb.action_field].dtype)], axis=0)
             return imagined_controls(emb, ctl, tctx)
 
-        out = self._imagine(z_context, jax.vmap(full)(chunks), view_mask, unroll)
+        out = self._imagine(z_context, jax.vmap(full)(chunks), view_mask, unroll, ring_segments)
         chex.assert_shape(out, (chunks.shape[0], chunks.shape[1], *z_context.shape[1:]))
         return out
 
@@ -621,8 +637,8 @@ def rollout_recompute(params: ModelParams, z_context, controls: Controls, view_m
 
 
 def rollout_candidates(params: ModelParams, z_context, context_controls: Controls, chunks, view_mask,
-                       unroll: int = 1):
-    return params.merge().rollout_candidates(z_context, context_controls, chunks, view_mask, unroll)
+                       unroll: int = 1, ring_segments: int = 1):
+    return params.merge().rollout_candidates(z_context, context_controls, chunks, view_mask, unroll, ring_segments)
 
 
 # ------------------------------------------------------------------ analytic cost model
