@@ -174,6 +174,8 @@ def test_ring_segments_read_only_filled_slots_and_compute_the_same(params, tctx,
     lowered = jax.jit(functools.partial(wm.rollout_candidates, ring_segments=segments)).lower(
         params, z, ctx, chunks, ALL).as_text()
     assert lowered.count("stablehlo.while") >= segments  # one scan per segment
+    with pytest.raises(ValueError, match=r"ring_segments: expected an int >= 1, got 0"):
+        wm.rollout_candidates(params, z, ctx, chunks, ALL, ring_segments=0)
 
 
 def test_rollout_traces_once(params):

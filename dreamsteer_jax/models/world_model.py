@@ -525,6 +525,8 @@ class WorldModel(nnx.Module):
             raise ValueError("z_context: expected at least one context frame, got 0")
         if chunks.ndim != 3 or chunks.shape[2] != emb.action_dim or chunks.shape[1] < 1:
             raise ValueError(f"chunks: expected shape [C, H >= 1, {emb.action_dim}], got {chunks.shape}")
+        if not isinstance(ring_segments, int) or ring_segments < 1:
+            raise ValueError(f"ring_segments: expected an int >= 1, got {ring_segments!r}")
         lengths = {f: tctx for f in emb.state_fields} | {emb.action_field: tctx - 1}
         check_controls(emb, context_controls, lengths)
 
