@@ -172,11 +172,14 @@ def run_views(args: Args, views: int, save=lambda rows, info: None) -> tuple[lis
             continue
         if variant not in fns:
             raise ValueError(f"--variants: unknown {variant!r}; valid: {VARIANTS}")
-        t0 = time.perf_counter()
-        out = fns[variant]()
-        sync(out)
-        first = first_cached if variant == "cached" else time.perf_counter() - t0
-        out = np.asarray((jnp.stack(out) if variant == "sequential" else out).astype(jnp.float32))
+        if variant == "cached":  # its first call made the reference above
+            out, first = ref, first_cached
+        else:
+            t0 = time.perf_counter()
+            out = fns[variant]()
+            sync(out)
+            first = time.perf_counter() - t0
+            out = np.asarray((jnp.stack(out) if variant == "sequential" else out).astype(jnp.float32))
         times = time_calls(fns[variant], args.calls, args.warmup, sync)
         if variant == "cached" and args.profile:
             info["profile_cached"] = profile_calls(fns[variant], sync, Path(args.profile) / f"cached_{views}view",
@@ -258,14 +261,13 @@ def _torch_variant(args, cfg, params, z0, full, view_mask, cached_out, flops, fl
         return None, {"failed": note}
     first = time.perf_counter() - t0
     note = {"torch": torch.__version__, "device": device, "compile": args.torch_compile, "mode": args.torch_mode}
-    if cached_out is not None:
-        diff, scale = twm.max_abs_diff(out, cached_out)
-        note.update(max_abs_diff=diff, max_abs_output=scale, matches=bool(diff <= args.check_tol * scale))
-        print(f"     torch: max |torch - cached| = {diff:.4g} (outputs up to {scale:.3g}; "
-              f"{'OK' if note['matches'] else 'MISMATCH'} at tol {args.check_tol} x max)", flush=True)
+    diff, scale = twm.max_abs_diff(out, cached_out)
+    note.update(max_abs_diff=diff, max_abs_output=scale, matches=bool(diff <= args.check_tol * scale))
+    print(f"     torch: max |torch - cached| = {diff:.4g} (outputs up to {scale:.3g}; "
+          f"{'OK' if note['matches'] else 'MISMATCH'} at tol {args.check_tol} x max)", flush=True)
     times = time_calls(lambda: model.rollout_candidates(z, ctl, vm), args.calls, args.warmup, sync)
     row = _row("torch", views, times, flops, floor_ms, args, first)
-    row.update({k: note[k] for k in ("max_abs_diff", "matches") if k in note})
+    row.update({k: note[k] for k in ("max_abs_diff", "matches")})
     print(f"{'torch':>10}: median {row['median_ms']:.2f} ms, p90 {row['p90_ms']:.2f} ms, {row['tflops']:.1f} TFLOP/s, "
           f"first call {first:.1f} s", flush=True)
     return row, note

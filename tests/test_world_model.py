@@ -169,11 +169,9 @@ def test_ring_segments_read_only_filled_slots_and_compute_the_same(params, tctx,
     chunks = jnp.stack([base["actions"][tctx - 1 :] * s for s in (1.0, -0.5)])
     ctx = dict(base, actions=base["actions"][: tctx - 1])
     one = jax.jit(wm.rollout_candidates)(params, z, ctx, chunks, ALL)
-    split = jax.jit(functools.partial(wm.rollout_candidates, ring_segments=segments))(params, z, ctx, chunks, ALL)
-    np.testing.assert_allclose(split, one, rtol=1e-5, atol=1e-5)
-    lowered = jax.jit(functools.partial(wm.rollout_candidates, ring_segments=segments)).lower(
-        params, z, ctx, chunks, ALL).as_text()
-    assert lowered.count("stablehlo.while") >= segments  # one scan per segment
+    lowered = jax.jit(functools.partial(wm.rollout_candidates, ring_segments=segments)).lower(params, z, ctx, chunks, ALL)
+    np.testing.assert_allclose(lowered.compile()(params, z, ctx, chunks, ALL), one, rtol=1e-5, atol=1e-5)
+    assert lowered.as_text().count("stablehlo.while") >= segments  # one scan per segment
     with pytest.raises(ValueError, match=r"ring_segments: expected an int >= 1, got 0"):
         wm.rollout_candidates(params, z, ctx, chunks, ALL, ring_segments=0)
 

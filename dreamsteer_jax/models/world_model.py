@@ -357,7 +357,7 @@ class WorldModel(nnx.Module):
         controls (fields [C, Tctx - 1 + H, .], states already imagined). Returns [C, H, V, P, Dx].
         ``unroll``: ``lax.scan``'s unroll of the H steps (>= H: all of them, no loop left in the
         program; the same result, a longer compile). ``ring_segments``: the H steps run as that
-        many consecutive scans (clipped to [1, H]); the steps of one scan attend only the ring
+        many consecutive scans (at most H; >= 1, checked by the callers); the steps of one scan attend only the ring
         slots filled by its last step, so the early steps do not read empty slots (until the ring
         wraps). The same result up to summation order; each segment compiles its own step body.
 
@@ -442,7 +442,7 @@ class WorldModel(nnx.Module):
         xs = (jnp.arange(h, dtype=jnp.int32), step_kv(cross_k), step_kv(cross_v))
         carry = (jnp.broadcast_to(z_ctx[-1], (n_cand, *z_ctx.shape[1:])), rings, ring_pos)
         preds = []
-        for seg in np.array_split(np.arange(h), min(max(ring_segments, 1), h)):  # static, a few segments
+        for seg in np.array_split(np.arange(h), min(ring_segments, h)):  # static, a few segments
             a, b = int(seg[0]), int(seg[-1]) + 1
             # before the ring wraps, steps 0 .. b-1 and the context fill exactly slots 0 .. tp + b - 1
             width = min(slots, tp + b)
