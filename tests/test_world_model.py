@@ -168,10 +168,12 @@ def test_ring_segments_read_only_filled_slots_and_compute_the_same(params, tctx,
     base = controls(tctx - 1 + h, tctx, seed=7)
     chunks = jnp.stack([base["actions"][tctx - 1 :] * s for s in (1.0, -0.5)])
     ctx = dict(base, actions=base["actions"][: tctx - 1])
-    one = jax.jit(wm.rollout_candidates)(params, z, ctx, chunks, ALL)
+    whole = jax.jit(wm.rollout_candidates).lower(params, z, ctx, chunks, ALL)
     lowered = jax.jit(functools.partial(wm.rollout_candidates, ring_segments=segments)).lower(params, z, ctx, chunks, ALL)
-    np.testing.assert_allclose(lowered.compile()(params, z, ctx, chunks, ALL), one, rtol=1e-5, atol=1e-5)
-    assert lowered.as_text().count("stablehlo.while") >= segments  # one scan per segment
+    np.testing.assert_allclose(lowered.compile()(params, z, ctx, chunks, ALL),
+                               whole.compile()(params, z, ctx, chunks, ALL), rtol=1e-5, atol=1e-5)
+    loops = lambda low: low.as_text().count("stablehlo.while")  # noqa: E731
+    assert loops(lowered) == loops(whole) + segments - 1  # the step scan became one scan per segment
     with pytest.raises(ValueError, match=r"ring_segments: expected an int >= 1, got 0"):
         wm.rollout_candidates(params, z, ctx, chunks, ALL, ring_segments=0)
 
