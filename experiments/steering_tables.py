@@ -46,7 +46,7 @@ INSTRUCTION_RUN_ORDER = ((("policy",), "none"), (("full",), "world_model"), (ORA
 # episodes are keyed by their index, not by the batch they ran in.
 RESUME_FIELDS = {"ood_objects": ("preset", "trials", "oracle_trials", "seed"),
                  "instruction_following": ("preset", "trials", "oracle_trials", "seed"),
-                 "proposal_count": ("preset", "k_object", "k_trials", "seed")}
+                 "proposal_count": ("preset", "k_object", "k_trials", "k_slots", "seed")}
 # The scored methods whose proposals K counts, in the order they run: the policy samples alone
 # first, the curve experiments/proposal_probe.py finds most room in (offline, imagination-scored
 # full picks primitives and stays flat at K <= 32), then the paper's full set.
@@ -65,10 +65,19 @@ class Args:
     k_methods: tuple[str, ...] = K_METHODS  # in the order they run
     k_object: str = "mustard"
     k_trials: int = 100
+    # Compiled policy-slot counts of the K sweep: each K runs with the smallest count >= K (a K above
+    # them all with K). Masked slots still run through the world model, so one compile at max(--ks)
+    # would make K = 1 cost as much as K = 32; these buckets halve the sweep for two extra compiles.
+    k_slots: tuple[int, ...] = (7, 16, 32)
     batch: int = 512
     seed: int = 0
     results: str = "results"
     resume: bool = False  # continue the cut tables in --results instead of starting them again
+
+
+def slots_for(k: int, k_slots: tuple[int, ...]) -> int:
+    """The compiled policy-slot count a sweep over K runs K with: the smallest of ``k_slots`` >= k."""
+    return min((n for n in k_slots if n >= k), default=k)
 
 
 def pick_episodes(env, seed: int, per_object: int, objects: list[str]):
@@ -164,7 +173,7 @@ def earlier_part(args: Args, name: str, bundle_id: str, key: str = "method"):
     payload = json.loads(path.read_text())
     meta = payload["meta"]
     then = {"bundle": meta.get("bundle"), **meta.get("config", {})}
-    now = {"bundle": bundle_id, **dataclasses.asdict(args)}
+    now = json.loads(json.dumps({"bundle": bundle_id, **dataclasses.asdict(args)}))  # tuples as JSON lists
     for field in ("bundle",) + RESUME_FIELDS[name]:
         if then.get(field) != now[field]:
             raise ValueError(f"--resume: {path} was measured with {field}={then.get(field)!r}, this run has "
@@ -208,6 +217,8 @@ def main(args: Args) -> None:
     bad = [m for m in args.k_methods if m not in K_METHODS]
     if "proposal_count" in args.tables and (bad or not args.k_methods):
         raise ValueError(f"Args.k_methods: expected a non-empty subset of {K_METHODS}, got {args.k_methods}")
+    if "proposal_count" in args.tables and not all(n >= 1 for n in args.k_slots + args.ks):
+        raise ValueError(f"Args.ks and Args.k_slots: expected K >= 1, got ks={args.ks}, k_slots={args.k_slots}")
     cfg, system, params = load_bundle(args.checkpoints, args.preset)
     bundle_id = fingerprint(args.checkpoints, args.preset)
     tok = text_lib.Tokenizer.from_config(cfg.policy.text)
@@ -277,22 +288,23 @@ def main(args: Args) -> None:
         from dreamsteer_jax.eval.closed_loop import run_episodes
         from dreamsteer_jax.steer.pipeline import method
 
-        kmax = max(args.ks)
         rows, parts, _ = earlier_part(args, "proposal_count", bundle_id, key=PROPOSAL_KEY)
         idx = eps[args.k_object]
-        steer_cfg = dataclasses.replace(cfg.steer, max_samples=kmax)
         done = {(r["method"], r["k"]) for r in rows}
         todo = [(m, k) for m in args.k_methods for k in args.ks if (m, k) not in done]
-        for name, k in todo:  # one compile (max_samples = kmax); the live K and the method are traced
+        for name, k in todo:  # one compile per slot count (kept across methods); the live K and the method are traced
+            slots = slots_for(k, args.k_slots)
+            steer_cfg = dataclasses.replace(cfg.steer, max_samples=slots)
             res = run_episodes(env, system, params, steer_cfg, cfg.execute_steps, tok, method(name)[1], len(idx),
                                seed=args.seed + 2, num_samples=k, batch=args.batch, rng_index=idx)
-            rows.append({"method": name, "object": args.k_object, "k": k, **rate_row(int(res.success.sum()), len(idx))})
+            rows.append({"method": name, "object": args.k_object, "k": k, "slots": slots,
+                         **rate_row(int(res.success.sum()), len(idx))})
             print(rows[-1], flush=True)
             rows.sort(key=lambda r: (args.k_methods.index(r["method"]) if r["method"] in args.k_methods
                                      else len(args.k_methods), r["k"]))
             write_results("proposal_count", rows, {_part_key(r, PROPOSAL_KEY): r["rate"] for r in rows},
                           meta("proposal_count", t0, parts), args.results,
-                          columns=["method", "object", "k", "trials", "successes", "rate", "ci95"])
+                          columns=["method", "object", "k", "slots", "trials", "successes", "rate", "ci95"])
 
 
 if __name__ == "__main__":

@@ -98,6 +98,8 @@ def test_proposal_count_parts_are_told_apart_by_method_and_k(tmp_path):
     with pytest.raises(ValueError, match=r"k_methods: expected a non-empty subset of \('policy\+steer', 'full'\), "
                                          r"got \('random',\)"):
         st.main(dataclasses.replace(args, tables=("proposal_count",), k_methods=("random",)))
+    with pytest.raises(ValueError, match=r"ks=\(1, 3\), k_slots=\(0,\)"):
+        st.main(dataclasses.replace(args, tables=("proposal_count",), ks=(1, 3), k_slots=(0,)))
 
 
 @pytest.mark.slow  # ~3 min of CPU compilation per run
@@ -106,11 +108,15 @@ def test_proposal_count_sweeps_each_method_and_resumes_only_the_missing_k(tmp_pa
 
     bundle.save_random_bundle(tmp_path / "bundle", "tiny")
     args = st.Args(checkpoints=str(tmp_path / "bundle"), preset="tiny", tables=("proposal_count",), ks=(1,),
-                   k_trials=2, batch=2, results=str(tmp_path))
+                   k_trials=2, batch=2, k_slots=(2,), results=str(tmp_path))
     st.main(args)
     st.main(dataclasses.replace(args, ks=(1, 2), resume=True))
     data = json.loads((tmp_path / "proposal_count.json").read_text())
     assert [(r["method"], r["k"]) for r in data["rows"]] == [("policy+steer", 1), ("policy+steer", 2),
                                                              ("full", 1), ("full", 2)]
     assert [p["measured"] for p in data["meta"]["parts"]] == [["full@1", "policy+steer@1"]]
-    assert all(r["trials"] == 2 for r in data["rows"])
+    assert all(r["trials"] == 2 and r["slots"] == 2 for r in data["rows"])
+
+
+def test_each_k_runs_with_the_smallest_slot_count_that_holds_it():
+    assert [st.slots_for(k, (7, 16, 32)) for k in (1, 7, 8, 16, 32, 40)] == [7, 7, 16, 16, 32, 40]
