@@ -51,6 +51,7 @@ RESUME_FIELDS = {"ood_objects": ("preset", "trials", "oracle_trials", "seed"),
 # first, the curve experiments/proposal_probe.py finds most room in (offline, imagination-scored
 # full picks primitives and stays flat at K <= 32), then the paper's full set.
 K_METHODS = ("policy+steer", "full")
+TABLE_K = 5  # policy samples per step in Tables 2 and 3 (method.md)
 PROPOSAL_KEY = ("method", "k")  # what tells one measured row of proposal_count from another
 
 
@@ -69,10 +70,22 @@ class Args:
     # them all with K). Masked slots still run through the world model, so one compile at max(--ks)
     # would make K = 1 cost as much as K = 32; these buckets halve the sweep for two extra compiles.
     k_slots: tuple[int, ...] = (7, 16, 32)
-    batch: int = 512
+    batch: int = 512  # environments per compiled batch, at most max_lanes // candidate slots
+    # Candidate rollouts (environments x candidate slots) one compiled batch may hold. On the H100 the
+    # K sweep's 128 environments x 40 slots asked for 76.5 GiB and ran out of memory; 50 x 40 ran,
+    # as did 200 x 13 on the H200 (batch, not results: episodes are keyed by index).
+    max_lanes: int = 2600
     seed: int = 0
     results: str = "results"
     resume: bool = False  # continue the cut tables in --results instead of starting them again
+
+
+def env_batch(batch: int, max_samples: int, max_lanes: int) -> int:
+    """Environments per compiled batch: ``batch``, lowered so that batch x (max_samples policy slots +
+    the primitives) candidate rollouts stay within ``max_lanes`` (at least one environment)."""
+    from dreamsteer_jax.steer.primitives import NUM_PRIMITIVES
+
+    return max(1, min(batch, max_lanes // (max_samples + NUM_PRIMITIVES)))
 
 
 def slots_for(k: int, k_slots: tuple[int, ...]) -> int:
@@ -98,8 +111,8 @@ def pick_episodes(env, seed: int, per_object: int, objects: list[str]):
     return out
 
 
-def run_table(env, system, params, cfg, tokenizer, methods, episodes_per_object, scorer, batch, seed, max_samples=5,
-              num_samples=5, on_rows=None, on_wall=None):
+def run_table(env, system, params, cfg, tokenizer, methods, episodes_per_object, scorer, batch, seed,
+              max_samples=TABLE_K, num_samples=TABLE_K, on_rows=None, on_wall=None):
     """Rows (method, object, trials, successes, contacts...) for ``methods`` sharing one compile.
 
     Methods run one after another from the same initial scenes; after each, ``on_wall(seconds)``
@@ -223,6 +236,7 @@ def main(args: Args) -> None:
     bundle_id = fingerprint(args.checkpoints, args.preset)
     tok = text_lib.Tokenizer.from_config(cfg.policy.text)
     o_trials = args.trials if args.oracle_trials is None else args.oracle_trials
+    table_batch = env_batch(args.batch, TABLE_K, args.max_lanes)
     cols = ["method", "object", "trials", "successes", "rate", "ci95", "contact_rate", "mean_final_progress",
             "policy_choice_rate"]
 
@@ -250,7 +264,7 @@ def main(args: Args) -> None:
                           columns=cols)
             return summary
 
-        rows = run_groups(env, system, params, cfg, tok, OOD_RUN_ORDER, eps, o_trials, args.batch, args.seed,
+        rows = run_groups(env, system, params, cfg, tok, OOD_RUN_ORDER, eps, o_trials, table_batch, args.seed,
                           walls, write_ood, prior)
         print(write_ood(rows), flush=True)
 
@@ -277,7 +291,7 @@ def main(args: Args) -> None:
                           notes="`average` rows pool contacts (the paper's metric) over the four scenes.")
             return summary
 
-        rows = run_groups(env, system, params, cfg, tok, INSTRUCTION_RUN_ORDER, eps, o_trials, args.batch,
+        rows = run_groups(env, system, params, cfg, tok, INSTRUCTION_RUN_ORDER, eps, o_trials, table_batch,
                           args.seed + 1, walls, write_instr, prior)
         print(write_instr(rows), flush=True)
 
@@ -296,7 +310,8 @@ def main(args: Args) -> None:
             slots = slots_for(k, args.k_slots)
             steer_cfg = dataclasses.replace(cfg.steer, max_samples=slots)
             res = run_episodes(env, system, params, steer_cfg, cfg.execute_steps, tok, method(name)[1], len(idx),
-                               seed=args.seed + 2, num_samples=k, batch=args.batch, rng_index=idx)
+                               seed=args.seed + 2, num_samples=k, batch=env_batch(args.batch, slots, args.max_lanes),
+                               rng_index=idx)
             rows.append({"method": name, "object": args.k_object, "k": k, "slots": slots,
                          **rate_row(int(res.success.sum()), len(idx))})
             print(rows[-1], flush=True)

@@ -120,3 +120,10 @@ def test_proposal_count_sweeps_each_method_and_resumes_only_the_missing_k(tmp_pa
 
 def test_each_k_runs_with_the_smallest_slot_count_that_holds_it():
     assert [st.slots_for(k, (7, 16, 32)) for k in (1, 7, 8, 16, 32, 40)] == [7, 7, 16, 16, 32, 40]
+
+
+def test_a_batch_holds_at_most_max_lanes_candidate_rollouts():
+    assert st.env_batch(512, 5, 2600) == 200  # 13 candidate slots
+    assert st.env_batch(128, 32, 2600) == 65  # 40 slots: 128 x 40 ran out of memory on the H100
+    assert st.env_batch(50, 32, 2600) == 50
+    assert st.env_batch(8, 32, 10) == 1

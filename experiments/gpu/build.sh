@@ -11,7 +11,8 @@
 # results.tar (the results/ files), log.txt, and for "build" the bundle as sim_bundle.tar.part-*
 # (15 MB pieces: `cat sim_bundle.tar.part-* | tar -x -C runs`).
 # Knobs: T_<STAGE> limits (s), TRIALS / ORACLE_TRIALS / POLICY_TRIALS / PROBE_STATES, TABLE_BATCH
-# (closed-loop environments per compiled batch of the tables, default 256), and gpu_bench.sh's
+# (closed-loop environments per compiled batch of the tables, default 256; steering_tables.py lowers it
+# to keep batch x candidate slots <= --max-lanes 2600, which the H100's memory holds), and gpu_bench.sh's
 # (T_SIM, SIM_BATCHES, ...) for the bench stage.
 set -o pipefail
 . experiments/gpu/setup.sh || exit 1
