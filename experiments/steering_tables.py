@@ -78,6 +78,9 @@ class Args:
     seed: int = 0
     results: str = "results"
     resume: bool = False  # continue the cut tables in --results instead of starting them again
+    # only these methods of ood_objects / instruction_following (None: all); e.g. after retraining
+    # only the world model, the methods that use it ("full", "policy+steer", "primitives+steer")
+    methods: tuple[str, ...] | None = None
 
 
 def env_batch(batch: int, max_samples: int, max_lanes: int) -> int:
@@ -151,15 +154,16 @@ def run_table(env, system, params, cfg, tokenizer, methods, episodes_per_object,
 
 
 def run_groups(env, system, params, cfg, tokenizer, groups, episodes_per_object, oracle_trials, batch, seed, walls,
-               write, prior_rows=()):
+               write, prior_rows=(), only=None):
     """``run_table`` for each (methods, scorer) of ``groups`` in turn, from the same scenes (the
     oracle group on the first ``oracle_trials`` per object; skipped at 0), leaving out the methods
-    that ``prior_rows`` (an earlier part, ``--resume``) already holds; ``write(rows_so_far)`` after
+    that ``prior_rows`` (an earlier part, ``--resume``) already holds and, given ``only``, those not in
+    it; ``write(rows_so_far)`` after
     every method; ``walls["learned"|"oracles"]`` accumulate wall seconds. Returns the rows."""
     rows = list(prior_rows)
     for methods, scorer in groups:
         oracle = scorer == "oracle"
-        methods = tuple(m for m in methods if m not in {r["method"] for r in rows})
+        methods = tuple(m for m in methods if m not in {r["method"] for r in rows} and (only is None or m in only))
         if not methods or (oracle and not oracle_trials):
             continue
         eps = {o: i[:oracle_trials] for o, i in episodes_per_object.items()} if oracle else episodes_per_object
@@ -230,6 +234,9 @@ def main(args: Args) -> None:
     bad = [m for m in args.k_methods if m not in K_METHODS]
     if "proposal_count" in args.tables and (bad or not args.k_methods):
         raise ValueError(f"Args.k_methods: expected a non-empty subset of {K_METHODS}, got {args.k_methods}")
+    unknown = sorted(set(args.methods or ()) - set(LEARNED + ORACLES))
+    if unknown:
+        raise ValueError(f"Args.methods: expected names among {LEARNED + ORACLES}, got unknown {unknown}")
     if "proposal_count" in args.tables and not all(n >= 1 for n in args.k_slots + args.ks):
         raise ValueError(f"Args.ks and Args.k_slots: expected K >= 1, got ks={args.ks}, k_slots={args.k_slots}")
     cfg, system, params = load_bundle(args.checkpoints, args.preset)
@@ -265,7 +272,7 @@ def main(args: Args) -> None:
             return summary
 
         rows = run_groups(env, system, params, cfg, tok, OOD_RUN_ORDER, eps, o_trials, table_batch, args.seed,
-                          walls, write_ood, prior)
+                          walls, write_ood, prior, only=args.methods)
         print(write_ood(rows), flush=True)
 
     if "instruction_following" in args.tables:
@@ -292,7 +299,7 @@ def main(args: Args) -> None:
             return summary
 
         rows = run_groups(env, system, params, cfg, tok, INSTRUCTION_RUN_ORDER, eps, o_trials, table_batch,
-                          args.seed + 1, walls, write_instr, prior)
+                          args.seed + 1, walls, write_instr, prior, only=args.methods)
         print(write_instr(rows), flush=True)
 
     if "proposal_count" in args.tables:

@@ -75,6 +75,12 @@ def test_run_groups_skips_the_methods_an_earlier_part_measured(monkeypatch):
     assert [sum(w.values()) for w in walls_when_written] == [1.0, 2.0, 3.0, 4.0, 5.0]
     assert [len(r) for r in written] == [3, 4, 5, 6, 7]
 
+    ran.clear()
+    rows = st.run_groups(None, None, None, None, None, st.OOD_RUN_ORDER, {"phone": list(range(4))}, 2, 4, 0, {},
+                         lambda rows: None, prior_rows=[_row("full")], only=("full", "policy+steer", "oracle_all"))
+    assert ran == [((("oracle_all",)), "oracle", 2), (("policy+steer",), "world_model", 4)]
+    assert [r["method"] for r in rows] == ["full", "oracle_all", "policy+steer"]
+
 
 def test_fingerprint_follows_the_files_not_the_folder(tmp_path):
     src = tmp_path / "a"
@@ -98,6 +104,8 @@ def test_proposal_count_parts_are_told_apart_by_method_and_k(tmp_path):
     with pytest.raises(ValueError, match=r"k_methods: expected a non-empty subset of \('policy\+steer', 'full'\), "
                                          r"got \('random',\)"):
         st.main(dataclasses.replace(args, tables=("proposal_count",), k_methods=("random",)))
+    with pytest.raises(ValueError, match=r"Args.methods: expected names among .*, got unknown \['fulll'\]"):
+        st.main(dataclasses.replace(args, methods=("full", "fulll")))
     with pytest.raises(ValueError, match=r"ks=\(1, 3\), k_slots=\(0,\)"):
         st.main(dataclasses.replace(args, tables=("proposal_count",), ks=(1, 3), k_slots=(0,)))
 

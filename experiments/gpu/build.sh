@@ -30,16 +30,28 @@ stage() { local limit=$1; shift; echo "== $(date +%T) $*" | tee -a "$OUT/log.txt
   timeout "$limit" "$@" 2>&1 | stdbuf -oL tr '\r' '\n' | grep --line-buffered -v -e warp -e 'it/s]' -e 's/it]' -e '[0-9]%|' \
     | tee -a "$OUT/log.txt"; pack; }
 has() { [[ " $STAGES " == *" $1 "* ]]; }
+# BUILD_OUT / DATA: where the build writes its bundle and its data (default /tmp, and the data is
+# deleted after the build). A warm machine keeps the repository's git-ignored files between calls,
+# so with both under runs/ (e.g. BUILD_OUT=runs/b1 DATA=runs/sim_data, kept) the next call on the
+# same machine trains on from them without generating again:
+#   STAGES="build" BUILD_OUT=runs/b2 BUILD_ARGS="--components world-model --base runs/b1 --warm-start
+#     --world-data runs/sim_data/world_world_train runs/sim_data/world_world_named
+#     --policy-data runs/sim_data/policy_policy_train ..." bash experiments/gpu/build.sh
+BUILD_OUT=${BUILD_OUT:-/tmp/sim_bundle}; DATA=${DATA:-/tmp/sim_data}
 if has build; then
-  stage ${T_BUILD:-440} python3 experiments/build_sim_bundle.py --out /tmp/sim_bundle --data /tmp/sim_data \
+  stage ${T_BUILD:-440} python3 experiments/build_sim_bundle.py --out "$BUILD_OUT" --data "$DATA" \
     --results $R --gen-batch 256 --check-trials 0 ${BUILD_ARGS:-}
-  [ -f /tmp/sim_bundle/bundle.json ] && tar -C /tmp -cf - sim_bundle | split -b 15M - "$OUT/sim_bundle.tar.part-"
-  rm -rf /tmp/sim_data; BUNDLE=/tmp/sim_bundle
+  [ -f "$BUILD_OUT/bundle.json" ] && tar -C "$(dirname "$BUILD_OUT")" -cf - "$(basename "$BUILD_OUT")" \
+    | split -b 15M - "$OUT/sim_bundle.tar.part-"
+  [ "$DATA" = /tmp/sim_data ] && rm -rf /tmp/sim_data
+  BUNDLE=$BUILD_OUT
 fi
 # PRIOR: a carried folder of table files from an earlier, cut call with the same bundle; the tables
 # then --resume from them (only the methods / K they lack are run)
 [ -n "${PRIOR:-}" ] && cp "$PRIOR"/*.json $R/
-TABLES="python3 experiments/steering_tables.py --checkpoints $BUNDLE --results $R --batch ${TABLE_BATCH:-256} ${PRIOR:+--resume}"
+# TABLE_METHODS: only these methods of Tables 2 and 3 (e.g. "full policy+steer" after retraining the world model)
+TABLES="python3 experiments/steering_tables.py --checkpoints $BUNDLE --results $R --batch ${TABLE_BATCH:-256}"
+TABLES="$TABLES ${PRIOR:+--resume} ${TABLE_METHODS:+--methods $TABLE_METHODS}"
 # T_PROBE: on an H200 (2026-12-19) the first 64-state batch (two compiles) had not finished after 95 s
 has probe && stage ${T_PROBE:-200} python3 experiments/imagination_quality.py --checkpoints $BUNDLE \
   --states ${PROBE_STATES:-256} --results $R
