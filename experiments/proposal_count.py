@@ -1,6 +1,6 @@
 """`results/proposal_count.json`: one table of `experiments/steering_tables.py` (see its docstring).
 
-    python experiments/proposal_count.py --checkpoints runs/sim_bundle --trials 100
+    python experiments/proposal_count.py --checkpoints runs/sim_bundle --k-trials 100
 """
 
 import dataclasses

@@ -177,6 +177,19 @@ def run_groups(env, system, params, cfg, tokenizer, groups, episodes_per_object,
     return rows
 
 
+def write_table(name: str, rows: list[dict], summary: dict, meta: dict, results: str, **kwargs) -> None:
+    """``report.write_results`` (JSON + Markdown), then the table's plot beside them (``<name>.png``,
+    ``eval.table_plots``; skipped with a message where matplotlib is missing)."""
+    from dreamsteer_jax.eval.report import write_results
+    from dreamsteer_jax.eval.table_plots import plot_table
+
+    write_results(name, rows, summary, meta, results, **kwargs)
+    try:
+        plot_table(name, rows, summary, Path(results) / f"{name}.png")
+    except ImportError as e:
+        print(f"skipped {name}.png: {e}", flush=True)
+
+
 def earlier_part(args: Args, name: str, bundle_id: str, key: str = "method"):
     """What ``--resume`` continues from: (rows, parts, summary) of table ``name`` in ``--results``,
     i.e. its measured rows (not the pooled "average" ones), the provenance of each earlier part
@@ -227,7 +240,7 @@ def average_rows(rows, key="successes"):
 def main(args: Args) -> None:
     from dreamsteer_jax.bundle import fingerprint, load_bundle
     from dreamsteer_jax.eval.metrics import rate_row
-    from dreamsteer_jax.eval.report import run_meta, write_results
+    from dreamsteer_jax.eval.report import run_meta
     from dreamsteer_jax.models import text as text_lib
     from dreamsteer_jax.sim.env import make_env
 
@@ -267,7 +280,7 @@ def main(args: Args) -> None:
             summary.update(wall_learned_s=walls.get("learned", 0.0), wall_oracles_s=walls.get("oracles", 0.0),
                            paper={"policy": 0.2375, "policy+steer": 0.425, "random": 0.0, "primitives+steer": 0.0,
                                   "full": 0.6625})
-            write_results("ood_objects", rows + avg, summary, meta("ood_objects", t0, parts), args.results,
+            write_table("ood_objects", rows + avg, summary, meta("ood_objects", t0, parts), args.results,
                           columns=cols)
             return summary
 
@@ -291,7 +304,7 @@ def main(args: Args) -> None:
             avg = average_rows(rows, key="contacts")
             summary = {r["method"]: {"contact_rate": r["rate"], "ci95": r["ci95"]} for r in avg}
             summary.update(wall_s=sum(walls.values()), paper={"policy": 0.3875, "full": 0.5625})
-            write_results("instruction_following", rows + avg, summary, meta("instruction_following", t0, parts),
+            write_table("instruction_following", rows + avg, summary, meta("instruction_following", t0, parts),
                           args.results,
                           columns=["method", "object", "trials", "contacts", "contact_rate", "contact_ci95",
                                    "successes", "rate", "ci95", "mean_final_progress"],
@@ -324,7 +337,7 @@ def main(args: Args) -> None:
             print(rows[-1], flush=True)
             rows.sort(key=lambda r: (args.k_methods.index(r["method"]) if r["method"] in args.k_methods
                                      else len(args.k_methods), r["k"]))
-            write_results("proposal_count", rows, {_part_key(r, PROPOSAL_KEY): r["rate"] for r in rows},
+            write_table("proposal_count", rows, {_part_key(r, PROPOSAL_KEY): r["rate"] for r in rows},
                           meta("proposal_count", t0, parts), args.results,
                           columns=["method", "object", "k", "slots", "trials", "successes", "rate", "ci95"])
 
