@@ -145,7 +145,9 @@ def run_table(env, system, params, cfg, tokenizer, methods, episodes_per_object,
             rows.append({"method": m, "object": o, **rate_row(int(s.sum()), int(sel.sum())),
                          "contacts": int(c.sum()), "contact_rate": float(c.mean()),
                          "mean_final_progress": float(res.final_progress[sel].mean()),
-                         "policy_choice_rate": float((res.chosen_source[sel] < 100).mean())})
+                         "policy_choice_rate": float((res.chosen_source[sel] < 100).mean()),
+                         # per-episode outcomes in episode order, for paired comparisons (paired_vs)
+                         "success_bits": _bits(s), "contact_bits": _bits(c)})
         print(f"{m}: {len(rng_index)} episodes in {time.time() - t0:.1f} s (first includes compile), "
               f"success {res.success.mean():.3f}, contact {res.contact.mean():.3f}", flush=True)
         if on_rows is not None:
@@ -226,6 +228,25 @@ def paper_order(rows):
     return sorted(rows, key=lambda r: order.get(r["method"], len(order)))
 
 
+def _bits(outcomes) -> str:
+    return "".join("1" if x else "0" for x in outcomes)
+
+
+def paired_vs(rows, base: str = "policy", bits: str = "success_bits") -> dict:
+    """Each method's paired difference from ``base`` (``metrics.paired_difference``) over the episodes
+    both ran: per object the method's n episodes against the first n of ``base``'s (the oracles run
+    the first ``oracle_trials`` of the same scenes). Rows without ``bits`` (older files) are left out."""
+    from dreamsteer_jax.eval.metrics import paired_difference
+
+    by = {(r["method"], r["object"]): r[bits] for r in rows if bits in r}
+    out = {}
+    for m in dict.fromkeys(k[0] for k in by):
+        pairs = [(s, by[base, o][:len(s)]) for (mm, o), s in by.items() if mm == m and (base, o) in by]
+        if m != base and pairs:
+            out[m] = paired_difference([int(c) for s, _ in pairs for c in s], [int(c) for _, t in pairs for c in t])
+    return out
+
+
 def average_rows(rows, key="successes"):
     """Per-method pooled row over objects (the tables' "average" column)."""
     from dreamsteer_jax.eval.metrics import rate_row
@@ -277,7 +298,8 @@ def main(args: Args) -> None:
             rows = paper_order(rows)
             avg = average_rows(rows)
             summary = {r["method"]: {"rate": r["rate"], "ci95": r["ci95"]} for r in avg}
-            summary.update(wall_learned_s=walls.get("learned", 0.0), wall_oracles_s=walls.get("oracles", 0.0),
+            summary.update(paired_vs_policy=paired_vs(rows),
+                           wall_learned_s=walls.get("learned", 0.0), wall_oracles_s=walls.get("oracles", 0.0),
                            paper={"policy": 0.2375, "policy+steer": 0.425, "random": 0.0, "primitives+steer": 0.0,
                                   "full": 0.6625})
             write_table("ood_objects", rows + avg, summary, meta("ood_objects", t0, parts), args.results,
@@ -303,7 +325,8 @@ def main(args: Args) -> None:
                           if k in ("rate", "ci95")})
             avg = average_rows(rows, key="contacts")
             summary = {r["method"]: {"contact_rate": r["rate"], "ci95": r["ci95"]} for r in avg}
-            summary.update(wall_s=sum(walls.values()), paper={"policy": 0.3875, "full": 0.5625})
+            summary.update(paired_vs_policy=paired_vs(rows, bits="contact_bits"), wall_s=sum(walls.values()),
+                           paper={"policy": 0.3875, "full": 0.5625})
             write_table("instruction_following", rows + avg, summary, meta("instruction_following", t0, parts),
                           args.results,
                           columns=["method", "object", "trials", "contacts", "contact_rate", "contact_ci95",

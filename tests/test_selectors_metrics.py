@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 from hypothesis import given, settings, strategies as st
 
-from dreamsteer_jax.eval.metrics import pearson, spearman, wilson_interval
+from dreamsteer_jax.eval.metrics import paired_difference, pearson, spearman, wilson_interval
 from dreamsteer_jax.steer.primitives import NUM_PRIMITIVES, PRIMITIVE_NAMES, primitive_chunks
 from dreamsteer_jax.steer.selectors import get_selector
 
@@ -62,3 +62,14 @@ def test_wilson_and_correlations():
     assert r == pytest.approx(1.0) and lo > 0.99
     assert spearman(x, x**3) == pytest.approx(1.0)
     assert spearman(x, -x) == pytest.approx(-1.0)
+
+
+def test_paired_difference_counts_discordant_episodes_and_narrows_when_outcomes_agree():
+    a, b = [1, 1, 0, 0, 1, 0, 1, 0], [1, 0, 0, 0, 1, 0, 1, 1]
+    d = paired_difference(a, b)
+    assert d["diff"] == pytest.approx(0.0) and (d["only_first"], d["only_second"], d["pairs"]) == (1, 1, 8)
+    assert d["ci95"][0] < 0 < d["ci95"][1]
+    same = paired_difference([1, 0] * 20, [1, 0] * 20)
+    assert same["ci95"] == [0.0, 0.0]  # identical outcomes: no spread, no doubt
+    with pytest.raises(ValueError, match=r"equal-length 1-D arrays of >= 2 outcomes, got \(3,\) and \(2,\)"):
+        paired_difference([1, 0, 1], [1, 0])

@@ -135,3 +135,13 @@ def test_a_batch_holds_at_most_max_lanes_candidate_rollouts():
     assert st.env_batch(128, 32, 2600) == 65  # 40 slots: 128 x 40 ran out of memory on the H100
     assert st.env_batch(50, 32, 2600) == 50
     assert st.env_batch(8, 32, 10) == 1
+
+
+def test_paired_vs_policy_pairs_each_method_with_the_same_scenes_of_the_policy():
+    rows = [{**_row("policy", o), "success_bits": bits} for o, bits in (("phone", "0101"), ("mustard", "1100"))]
+    rows += [{**_row("full", o), "success_bits": bits} for o, bits in (("phone", "1101"), ("mustard", "1100"))]
+    rows += [{**_row("oracle_all", "phone"), "success_bits": "11"}, _row("random")]  # oracles: the first scenes
+    got = st.paired_vs(rows)
+    assert set(got) == {"full", "oracle_all"}  # random has no per-episode outcomes (an older file)
+    assert got["full"]["diff"] == 1 / 8 and (got["full"]["only_first"], got["full"]["only_second"]) == (1, 0)
+    assert got["oracle_all"]["diff"] == 1 / 2 and got["oracle_all"]["pairs"] == 2

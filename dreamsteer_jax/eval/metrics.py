@@ -1,4 +1,5 @@
-"""Statistics for results files: Wilson intervals, Pearson / Spearman with confidence intervals."""
+"""Statistics for results files: Wilson intervals, paired rate differences, Pearson / Spearman with
+confidence intervals."""
 
 from __future__ import annotations
 
@@ -23,6 +24,19 @@ def wilson_interval(successes: int, trials: int, z: float = 1.959964) -> tuple[f
 def rate_row(successes: int, trials: int) -> dict:
     lo, hi = wilson_interval(successes, trials)
     return {"trials": int(trials), "successes": int(successes), "rate": successes / trials, "ci95": [lo, hi]}
+
+
+def paired_difference(a, b, z: float = 1.959964) -> dict:
+    """Mean of ``a - b`` over paired 0/1 outcomes (the same episodes under two methods) with a normal
+    95% interval from the paired differences' spread; tighter than two separate Wilson intervals
+    when the methods succeed on the same scenes. Also the discordant counts (a only, b only)."""
+    a, b = np.asarray(a, np.float64), np.asarray(b, np.float64)
+    if a.shape != b.shape or a.ndim != 1 or a.size < 2:
+        raise ValueError(f"paired_difference: need two equal-length 1-D arrays of >= 2 outcomes, got {a.shape} and {b.shape}")
+    d = a - b
+    half = z * float(d.std(ddof=1)) / math.sqrt(d.size)
+    return {"diff": float(d.mean()), "ci95": [float(d.mean()) - half, float(d.mean()) + half], "pairs": int(d.size),
+            "only_first": int((d > 0).sum()), "only_second": int((d < 0).sum())}
 
 
 def pearson(x, y) -> tuple[float, tuple[float, float]]:
