@@ -160,8 +160,8 @@ def run_groups(env, system, params, cfg, tokenizer, groups, episodes_per_object,
     """``run_table`` for each (methods, scorer) of ``groups`` in turn, from the same scenes (the
     oracle group on the first ``oracle_trials`` per object; skipped at 0), leaving out the methods
     that ``prior_rows`` (an earlier part, ``--resume``) already holds and, given ``only``, those not in
-    it; ``write(rows_so_far)`` after
-    every method; ``walls["learned"|"oracles"]`` accumulate wall seconds. Returns the rows."""
+    it; ``write(rows_so_far)`` after every method; ``walls["learned"|"oracles"]`` accumulate wall
+    seconds. Returns the rows."""
     rows = list(prior_rows)
     for methods, scorer in groups:
         oracle = scorer == "oracle"
@@ -303,7 +303,7 @@ def main(args: Args) -> None:
                            paper={"policy": 0.2375, "policy+steer": 0.425, "random": 0.0, "primitives+steer": 0.0,
                                   "full": 0.6625})
             write_table("ood_objects", rows + avg, summary, meta("ood_objects", t0, parts), args.results,
-                          columns=cols)
+                        columns=cols)
             return summary
 
         rows = run_groups(env, system, params, cfg, tok, OOD_RUN_ORDER, eps, o_trials, table_batch, args.seed,
@@ -328,10 +328,10 @@ def main(args: Args) -> None:
             summary.update(paired_vs_policy=paired_vs(rows, bits="contact_bits"), wall_s=sum(walls.values()),
                            paper={"policy": 0.3875, "full": 0.5625})
             write_table("instruction_following", rows + avg, summary, meta("instruction_following", t0, parts),
-                          args.results,
-                          columns=["method", "object", "trials", "contacts", "contact_rate", "contact_ci95",
-                                   "successes", "rate", "ci95", "mean_final_progress"],
-                          notes="`average` rows pool contacts (the paper's metric) over the four scenes.")
+                        args.results,
+                        columns=["method", "object", "trials", "contacts", "contact_rate", "contact_ci95",
+                                 "successes", "rate", "ci95", "mean_final_progress"],
+                        notes="`average` rows pool contacts (the paper's metric) over the four scenes.")
             return summary
 
         rows = run_groups(env, system, params, cfg, tok, INSTRUCTION_RUN_ORDER, eps, o_trials, table_batch,
@@ -356,13 +356,13 @@ def main(args: Args) -> None:
                                seed=args.seed + 2, num_samples=k, batch=env_batch(args.batch, slots, args.max_lanes),
                                rng_index=idx)
             rows.append({"method": name, "object": args.k_object, "k": k, "slots": slots,
-                         **rate_row(int(res.success.sum()), len(idx))})
+                         **rate_row(int(res.success.sum()), len(idx)), "success_bits": _bits(res.success)})
             print(rows[-1], flush=True)
             rows.sort(key=lambda r: (args.k_methods.index(r["method"]) if r["method"] in args.k_methods
                                      else len(args.k_methods), r["k"]))
             write_table("proposal_count", rows, {_part_key(r, PROPOSAL_KEY): r["rate"] for r in rows},
-                          meta("proposal_count", t0, parts), args.results,
-                          columns=["method", "object", "k", "slots", "trials", "successes", "rate", "ci95"])
+                        meta("proposal_count", t0, parts), args.results,
+                        columns=["method", "object", "k", "slots", "trials", "successes", "rate", "ci95"])
 
 
 if __name__ == "__main__":
