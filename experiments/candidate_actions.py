@@ -63,7 +63,7 @@ def main(args: Args) -> None:
     import jax.numpy as jnp
     import numpy as np
 
-    from dreamsteer_jax.bundle import load_bundle
+    from dreamsteer_jax.bundle import fingerprint, load_bundle
     from dreamsteer_jax.eval.closed_loop import instruction_table
     from dreamsteer_jax.eval.probe import clip_scores, probe_batches
     from dreamsteer_jax.eval.report import run_meta, write_results
@@ -74,6 +74,7 @@ def main(args: Args) -> None:
 
     t0 = time.time()
     cfg, system, params = load_bundle(args.checkpoints, args.preset)
+    bundle_id = fingerprint(args.checkpoints, args.preset)
     rows = []
     world = make_env("world_train", cfg.env)
     for kind in expert_lib.POLICIES:
@@ -105,7 +106,8 @@ def main(args: Args) -> None:
     print(summary, flush=True)
     cols = ["group", "kind", "n", "dp_mean", "dp_p90", "drot_mean", "grip_mean", "grip_binary_share", "score_real",
             "score_imagined", "gain"]
-    meta = run_meta("candidate_actions", args.preset, args.seed, time.time() - t0, config=dataclasses.asdict(args))
+    meta = run_meta("candidate_actions", args.preset, args.seed, time.time() - t0,
+                    config=dataclasses.asdict(args), bundle=bundle_id)
     write_results("candidate_actions", rows, summary, meta, args.results, columns=cols,
                   notes="dp / drot: per-step translation (m) and rotation (rad) norms; grip: the gripper channel "
                         "(data: 0 open / 1 closed commands).")

@@ -175,6 +175,7 @@ def main(args: Args) -> None:
 
 def _report(args: Args, train: dict, test: dict, t0: float) -> None:
     """Fits the readouts on ``train``, scores ``test`` (probe arrays) and writes the results file."""
+    from dreamsteer_jax.bundle import fingerprint
     from dreamsteer_jax.eval.probe import candidate_pools
     from dreamsteer_jax.eval.report import markdown_table, run_meta, write_results
 
@@ -195,7 +196,9 @@ def _report(args: Args, train: dict, test: dict, t0: float) -> None:
     cols = ["frames", "score", "candidates", "spearman", "spearman_se", "spearman_n", "selection_gain", "se",
             "over_policy", "over_policy_se", "primitive_rate", "n"]
     write_results("critic_readout", rows, summary,
-                  run_meta("critic_readout", args.preset, args.seed, time.time() - t0, config=dataclasses.asdict(args)),
+                  run_meta("critic_readout", args.preset, args.seed, time.time() - t0,
+                           config=dataclasses.asdict(args),
+                           bundle=None if args.from_arrays else fingerprint(args.checkpoints, args.preset)),
                   args.results, columns=cols,
                   notes="readout: ridge from the critic's features (last frame minus start) to the true gain, "
                         f"fitted on {args.train_task} probe states, scored on {args.test_task} ones.")

@@ -44,7 +44,7 @@ def main(args: Args) -> None:
     import jax.numpy as jnp
     import numpy as np
 
-    from dreamsteer_jax.bundle import load_bundle
+    from dreamsteer_jax.bundle import fingerprint, load_bundle
     from dreamsteer_jax.eval.closed_loop import instruction_table
     from dreamsteer_jax.eval.metrics import pearson, spearman
     from dreamsteer_jax.eval.probe import probe_batches
@@ -56,6 +56,7 @@ def main(args: Args) -> None:
 
     t0 = time.time()
     cfg, system, params = load_bundle(args.checkpoints, args.preset)
+    bundle_id = fingerprint(args.checkpoints, args.preset)
     env = make_env(args.task, cfg.env)
     table = jnp.asarray(instruction_table(env, text_lib.Tokenizer.from_config(cfg.policy.text)))
     outs, psnrs = [], []
@@ -67,7 +68,8 @@ def main(args: Args) -> None:
         print(f"probed {sum(len(o['gain']) for o in outs)}/{args.states} states, {time.time() - t0:.0f} s", flush=True)
     res = {k: np.concatenate([o[k] for o in outs]) for k in outs[0]}
     n_states, c, h = res["mse_world_model"].shape
-    meta = lambda name: run_meta(name, args.preset, args.seed, time.time() - t0, config=dataclasses.asdict(args))  # noqa: E731
+    meta = lambda name: run_meta(name, args.preset, args.seed, time.time() - t0,  # noqa: E731
+                                 config=dataclasses.asdict(args), bundle=bundle_id)
 
     # --- world model: latent MSE per step
     rows = []

@@ -173,7 +173,7 @@ def episode_row(args: Args, cfg, system, params, env, tokenizer, envs: int) -> d
 def main(args: Args) -> None:
     import jax
 
-    from dreamsteer_jax.bundle import load_bundle, random_bundle
+    from dreamsteer_jax.bundle import fingerprint, load_bundle, random_bundle
     from dreamsteer_jax.eval.report import run_meta, write_results
     from dreamsteer_jax.models import text as text_lib
     from dreamsteer_jax.sim.env import make_env
@@ -184,8 +184,10 @@ def main(args: Args) -> None:
     t_start = time.time()
     if args.checkpoints:
         cfg, system, params = load_bundle(args.checkpoints, args.preset, args.override)
+        bundle_id = fingerprint(args.checkpoints, args.preset)
     else:
         cfg, system, params = random_bundle(args.preset, args.seed, args.override)
+        bundle_id = "random"
     env_cfg = cfg.env if args.episode_length is None else dataclasses.replace(cfg.env, episode_length=args.episode_length)
     env = make_env(args.task, env_cfg)
     tokenizer = text_lib.Tokenizer.from_config(cfg.policy.text)
@@ -203,7 +205,8 @@ def main(args: Args) -> None:
             summary["stage_sum_ms"] = sum(by[s]["median_ms"] for s in by if s != "steer_step")
         summary["episodes_per_s"] = {str(r["envs"]): r["episodes_per_s"] for r in rows if "envs" in r}
         write_results("latency", rows, summary,
-                      run_meta("latency", args.preset, args.seed, time.time() - t_start, config=dataclasses.asdict(args)),
+                      run_meta("latency", args.preset, args.seed, time.time() - t_start,
+                               config=dataclasses.asdict(args), bundle=bundle_id),
                       args.results, columns=cols)
 
     if args.stages:

@@ -56,7 +56,7 @@ def main(args: Args) -> None:
     import jax.numpy as jnp
     import numpy as np
 
-    from dreamsteer_jax.bundle import load_bundle
+    from dreamsteer_jax.bundle import fingerprint, load_bundle
     from dreamsteer_jax.data.generate import generate_dataset
     from dreamsteer_jax.data.loader import WindowLoader
     from dreamsteer_jax.data.shards import STEP_FIELDS, read_manifest
@@ -67,6 +67,7 @@ def main(args: Args) -> None:
 
     t0 = time.time()
     cfg, system, params = load_bundle(args.checkpoints, args.preset)
+    bundle_id = fingerprint(args.checkpoints, args.preset)
     h = cfg.policy.horizon
     with contextlib.nullcontext(args.data) if args.data is not None else tempfile.TemporaryDirectory() as data:
         if args.data is None:
@@ -106,7 +107,8 @@ def main(args: Args) -> None:
     for r in rows:
         print(r, flush=True)
     write_results("policy_fit", rows, figures,
-                  run_meta("policy_fit", args.preset, args.seed, time.time() - t0, config=dataclasses.asdict(args)),
+                  run_meta("policy_fit", args.preset, args.seed, time.time() - t0,
+                           config=dataclasses.asdict(args), bundle=bundle_id),
                   args.results, columns=["metric", "value", "n"])
 
 

@@ -87,7 +87,7 @@ def main(args: Args) -> None:
     import jax
     import numpy as np
 
-    from dreamsteer_jax.bundle import load_bundle
+    from dreamsteer_jax.bundle import fingerprint, load_bundle
     from dreamsteer_jax.eval.closed_loop import instruction_table, run_episodes, summarize
     from dreamsteer_jax.eval.report import run_meta, write_results
     from dreamsteer_jax.models import text as text_lib
@@ -96,6 +96,7 @@ def main(args: Args) -> None:
 
     t0 = time.time()
     cfg, system, params = load_bundle(args.checkpoints, args.preset)
+    bundle_id = fingerprint(args.checkpoints, args.preset)
     tok = text_lib.Tokenizer.from_config(cfg.policy.text)
     steer_cfg, meth = method_config("policy", cfg.steer, max_samples=args.num_samples)
     rows, spread = [], {}
@@ -118,7 +119,8 @@ def main(args: Args) -> None:
                for r in rows if r["object"] == "all"}
     summary = {"success": overall, "spread": spread, "room_to_steer": room_to_steer(overall),
                "room_to_steer_rule": ROOM_TO_STEER_RULE}
-    meta = run_meta("policy_quality", args.preset, args.seed, time.time() - t0, config=dataclasses.asdict(args))
+    meta = run_meta("policy_quality", args.preset, args.seed, time.time() - t0,
+                    config=dataclasses.asdict(args), bundle=bundle_id)
     write_results("policy_quality", rows, summary, meta, args.results,
                   columns=["task", "object", "trials", "successes", "rate", "ci95", "contacts", "contact_rate"])
     print(summary, flush=True)

@@ -122,13 +122,16 @@ def main(args: Args) -> None:
 
 def _report(args: Args, res: dict, t0: float) -> None:
     """Writes the curve of probe arrays ``res`` (results file, Markdown, plot)."""
+    from dreamsteer_jax.bundle import fingerprint
     from dreamsteer_jax.eval.report import run_meta, write_results
 
     rows = selection_curve(res, tuple(sorted(set(args.ks))))
     summary = {f"{r['selector']}{'+primitives' if r['primitives'] else ''}@{r['k']}": r["value"] for r in rows}
     summary["policy"] = float(res["gain"][:, 0].mean())  # the first sample: no steering
     summary["within_state_spearman"] = rank_agreement(res)
-    meta = run_meta("proposal_probe", args.preset, args.seed, time.time() - t0, config=dataclasses.asdict(args))
+    meta = run_meta("proposal_probe", args.preset, args.seed, time.time() - t0,
+                    config=dataclasses.asdict(args),
+                    bundle=None if args.from_arrays else fingerprint(args.checkpoints, args.preset))
     write_results("proposal_probe", rows, summary, meta, args.results,
                   columns=["k", "primitives", "selector", "value", "se", "over_policy", "over_policy_se",
                            "primitive_rate", "n"])

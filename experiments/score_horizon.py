@@ -179,6 +179,7 @@ def check_horizons(horizons, h: int) -> None:
 
 
 def main(args: Args) -> None:
+    from dreamsteer_jax.bundle import fingerprint
     from dreamsteer_jax.eval.probe import policy_sample_argmax, selection
     from dreamsteer_jax.eval.report import markdown_table, run_meta, write_results
 
@@ -204,7 +205,9 @@ def main(args: Args) -> None:
     cols = ["frames", "rule", "k", "candidates", "selection_gain", "se", "over_policy", "over_policy_se",
             *(["over_baseline", "over_baseline_se"] if baseline else []), "primitive_rate", "n"]
     write_results("score_horizon", rows, summary,
-                  run_meta("score_horizon", args.preset, args.seed, time.time() - t0, config=dataclasses.asdict(args)),
+                  run_meta("score_horizon", args.preset, args.seed, time.time() - t0,
+                           config=dataclasses.asdict(args),
+                           bundle=None if args.from_arrays else fingerprint(args.checkpoints, args.preset)),
                   args.results, columns=cols,
                   notes="selection_gain: mean true progress gain over the chunk of the argmax candidate; "
                         "baselines in the summary (policy_first_sample = no steering).")

@@ -54,7 +54,7 @@ def main(args: Args) -> None:
     import jax.numpy as jnp
     import numpy as np
 
-    from dreamsteer_jax.bundle import load_bundle
+    from dreamsteer_jax.bundle import fingerprint, load_bundle
     from dreamsteer_jax.data.shards import load_shard, read_manifest
     from dreamsteer_jax.eval.report import run_meta, write_results
     from dreamsteer_jax.models import text as text_lib
@@ -62,6 +62,7 @@ def main(args: Args) -> None:
 
     t0 = time.time()
     cfg, system, params = load_bundle(args.checkpoints, args.preset)
+    bundle_id = fingerprint(args.checkpoints, args.preset)
     view, h = cfg.steer.score_view, args.horizon
     arrays, meta = load_shard(args.data, read_manifest(args.data)["shards"][0]["name"])
     rng = np.random.default_rng(args.seed)
@@ -92,7 +93,7 @@ def main(args: Args) -> None:
     for r in rows:
         print(r, flush=True)
     meta_out = run_meta("value_degradation", args.preset, args.seed, time.time() - t0, data=args.data,
-                        checkpoints=args.checkpoints, frames=args.frames, horizon=h)
+                        checkpoints=args.checkpoints, frames=args.frames, horizon=h, bundle=bundle_id)
     write_results("value_degradation", rows, {"horizon": h, "frames": args.frames}, meta_out, args.results)
 
 

@@ -81,13 +81,14 @@ def main(args: Args) -> None:
     import numpy as np
     from flax import nnx
 
-    from dreamsteer_jax.bundle import load_bundle
+    from dreamsteer_jax.bundle import fingerprint, load_bundle
     from dreamsteer_jax.data.loader import WindowLoader
     from dreamsteer_jax.eval.report import run_meta, write_results
     from dreamsteer_jax.train import wm_train as wt
 
     t0 = time.time()
     cfg, system, params = load_bundle(args.checkpoints, args.preset)
+    bundle_id = fingerprint(args.checkpoints, args.preset)
     graphdef, state = nnx.split(wt.WMTrainModule(params.world_model.merge(), system.vision, params.vision))
     errors = jax.jit(lambda s, b: window_errors(nnx.merge(graphdef, s), b, args.horizon))
     loader = WindowLoader(args.data, window=args.horizon + 2, batch_size=args.batch_size, seed=args.seed)
@@ -109,7 +110,8 @@ def main(args: Args) -> None:
     patches = moving_patch_figures(res["patch_model"][present], res["patch_copy"][present])
     rows += [{"metric": k, "value": v, "n": int(present.sum())} for k, v in patches.items()]
     summary = {f"{r['metric']}_{r.get('actions', '')}".rstrip("_"): r["value"] for r in rows}
-    meta = run_meta("wm_action_use", args.preset, args.seed, time.time() - t0, config=dataclasses.asdict(args))
+    meta = run_meta("wm_action_use", args.preset, args.seed, time.time() - t0,
+                    config=dataclasses.asdict(args), bundle=bundle_id)
     write_results("wm_action_use", rows, summary, meta, args.results,
                   columns=["metric", "actions", "value", "won", "won_by_10pct", "n"])
     for r in rows:

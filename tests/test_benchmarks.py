@@ -309,7 +309,7 @@ def test_critic_readout_runs_on_the_tiny_preset(tmp_path):
 
 @pytest.mark.slow  # the probe program compiles for minutes on the CPU, as test_score_horizon's
 def test_proposal_probe_runs_on_the_tiny_preset(tmp_path):
-    from dreamsteer_jax.bundle import save_random_bundle
+    from dreamsteer_jax.bundle import fingerprint, save_random_bundle
 
     save_random_bundle(tmp_path / "bundle", "tiny")
     pp = load_script("experiments/proposal_probe.py")
@@ -326,8 +326,10 @@ def test_proposal_probe_runs_on_the_tiny_preset(tmp_path):
     with pytest.raises(ValueError, match="ks: expected values <= 3"):
         pp.main(pp.Args(from_arrays=str(tmp_path / "proposal_probe_arrays.npz"), ks=(1, 4), results=str(tmp_path)))
     pp.main(pp.Args(from_arrays=str(tmp_path / "proposal_probe_arrays.npz"), ks=(1, 3), results=str(tmp_path / "re")))
-    rerun = json.loads((tmp_path / "re" / "proposal_probe.json").read_text())["rows"]
-    assert [r["value"] for r in rerun] == pytest.approx([r["value"] for r in data["rows"]])
+    rerun = json.loads((tmp_path / "re" / "proposal_probe.json").read_text())
+    assert [r["value"] for r in rerun["rows"]] == pytest.approx([r["value"] for r in data["rows"]])
+    # the probed weights are named; a report from arrays alone cannot know them
+    assert data["meta"]["bundle"] == fingerprint(tmp_path / "bundle", "tiny") and rerun["meta"]["bundle"] is None
 
 
 def test_imagination_quality_refuses_a_negative_video_count_before_probing():
