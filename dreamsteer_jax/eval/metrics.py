@@ -26,6 +26,11 @@ def rate_row(successes: int, trials: int) -> dict:
     return {"trials": int(trials), "successes": int(successes), "rate": successes / trials, "ci95": [lo, hi]}
 
 
+def standard_error(x: np.ndarray) -> float:
+    """Standard error of the mean of ``x`` [S] (nan for fewer than two values)."""
+    return float(np.std(x, ddof=1) / np.sqrt(len(x))) if len(x) > 1 else float("nan")
+
+
 def paired_difference(a, b, z: float = 1.959964) -> dict:
     """Mean of ``a - b`` over paired 0/1 outcomes (the same episodes under two methods) with a normal
     95% interval from the paired differences' spread; tighter than two separate Wilson intervals
@@ -34,8 +39,8 @@ def paired_difference(a, b, z: float = 1.959964) -> dict:
     if a.shape != b.shape or a.ndim != 1 or a.size < 2:
         raise ValueError(f"paired_difference: need two equal-length 1-D arrays of >= 2 outcomes, got {a.shape} and {b.shape}")
     d = a - b
-    half = z * float(d.std(ddof=1)) / math.sqrt(d.size)
-    return {"diff": float(d.mean()), "ci95": [float(d.mean()) - half, float(d.mean()) + half], "pairs": int(d.size),
+    mean, half = float(d.mean()), z * standard_error(d)
+    return {"diff": mean, "ci95": [mean - half, mean + half], "pairs": int(d.size),
             "only_first": int((d > 0).sum()), "only_second": int((d < 0).sum())}
 
 

@@ -41,6 +41,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from dreamsteer_jax.eval.metrics import standard_error
 from dreamsteer_jax.steer.candidates import SOURCE_PRIMITIVE, build_candidates, gripper_command_of
 from dreamsteer_jax.steer.pipeline import (SteerConfig, SteerParams, SteerSystem, decode_frame_view, decode_view,
                                           imagine_latents, score_frames, true_rollouts)
@@ -152,11 +153,6 @@ def paired_lift(gain: np.ndarray, pick: np.ndarray, reference: np.ndarray) -> tu
     idx = np.arange(gain.shape[0])
     diff = gain[idx, pick] - gain[idx, reference]
     return float(diff.mean()), standard_error(diff)
-
-
-def standard_error(x: np.ndarray) -> float:
-    """Standard error of the mean of ``x`` [S] over states (nan for fewer than two)."""
-    return float(np.std(x, ddof=1) / np.sqrt(len(x))) if len(x) > 1 else float("nan")
 
 
 def within_state_spearman(a: np.ndarray, b: np.ndarray, mask: np.ndarray) -> dict:

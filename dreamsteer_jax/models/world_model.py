@@ -357,9 +357,10 @@ class WorldModel(nnx.Module):
         controls (fields [C, Tctx - 1 + H, .], states already imagined). Returns [C, H, V, P, Dx].
         ``unroll``: ``lax.scan``'s unroll of the H steps (>= H: all of them, no loop left in the
         program; the same result, a longer compile). ``ring_segments``: the H steps run as that
-        many consecutive scans (at most H; >= 1, checked by the callers); the steps of one scan attend only the ring
-        slots filled by its last step, so the early steps do not read empty slots (until the ring
-        wraps). The same result up to summation order; each segment compiles its own step body.
+        many consecutive scans (at most H; an int >= 1, checked by ``rollout_candidates``); the steps
+        of one scan attend only the ring slots filled by its last step, so the early steps do not
+        read empty slots (until the ring wraps). The same result up to summation order; each
+        segment compiles its own step body.
 
         1. Control stream, all candidates and all frames in one pass (it never reads the visual
            stream): per layer, the cross-attention keys/values of every frame.
