@@ -58,6 +58,9 @@ class Args:
     # the cached rollout's H steps as this many scans, each attending only the filled KV-ring slots
     # (WorldModel._imagine; 1: one scan reading every slot at every step)
     ring_segments: int = 1
+    # world-model ring_attention: the cached rollout's one-frame temporal attention over the KV ring
+    # ("sdpa": attention.attend, einsums with a query length of 1; "reduce": attention.attend_one_query)
+    ring_attention: str = "sdpa"
     dump_hlo: bool = False  # write the cached variant's optimised HLO next to the results
     profile: str | None = None  # folder for a jax.profiler trace of 3 cached calls per view count (summarised
     # into the results by benchmarks/trace_summary.py: kernels, idle fraction, time by kernel category)
@@ -92,7 +95,8 @@ def make_model(args: Args, views: int):
     if args.preset not in wm.PRESETS:
         raise KeyError(f"--preset {args.preset!r} unknown; valid: {sorted(wm.PRESETS)}")
     base = wm.PRESETS[args.preset]  # = configs.get_config(preset).world_model, without importing the simulator
-    cfg = dataclasses.replace(base, num_views=views, attention_impl=args.attention or None)
+    cfg = dataclasses.replace(base, num_views=views, attention_impl=args.attention or None,
+                              ring_attention=args.ring_attention)
     model = wm.WorldModel(cfg, rngs=nnx.Rngs(args.seed))
     k = model.out_proj.kernel
     model.out_proj.kernel[...] = args.out_scale / np.sqrt(cfg.d_model) * jax.random.normal(jax.random.key(1), k.shape)
@@ -159,6 +163,7 @@ def run_views(args: Args, views: int, save=lambda rows, info: None) -> tuple[lis
     first_cached = time.perf_counter() - t0 + compile_cached
     info = {"views": views, "tokens_per_frame": cfg.num_tokens, "params": wm.param_count(cfg), "floor_ms": floor_ms,
             "attention": args.attention, "unroll": args.unroll, "ring_segments": args.ring_segments,
+            "ring_attention": args.ring_attention,
             "gflop": {k: v / 1e9 for k, v in flops.items()}, "hlo_cached": hlo_stats(hlo),
             "max_abs_output": float(np.max(np.abs(ref)))}
     print(f"cached HLO: {info['hlo_cached']}", flush=True)
@@ -309,7 +314,7 @@ def main(args: Args) -> None:
             raise ValueError(f"--variants: unknown {v!r}; valid: {VARIANTS}")
     t_start = time.time()
     print(f"steer_latency: {jax.devices()[0].device_kind}, preset {args.preset}, {args.candidates} candidates x "
-          f"H={args.horizon}, {args.dtype}, attention {args.attention}", flush=True)
+          f"H={args.horizon}, {args.dtype}, attention {args.attention}, ring attention {args.ring_attention}", flush=True)
     cols = ["variant", "views", "median_ms", "p90_ms", "calls", "tflops", "pct_of_floor", "gflop", "first_call_s"]
     notes = ("TFLOP/s: each variant's own analytic FLOPs / median; pct_of_floor: (cached FLOPs / peak) / median. "
              f"Peak {args.peak_tflops:.0f} TFLOP/s dense bf16 (H100 SXM; H200 the same).")

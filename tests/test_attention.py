@@ -20,6 +20,7 @@ from dreamsteer_jax.models.attention import (
     TemporalAttention,
     attend,
     attend_keys,
+    attend_one_query,
     attend_present_first,
     banded_causal,
     grid_positions,
@@ -156,10 +157,13 @@ def test_ring_stepping_equals_full_sequence(mods, kind):
     np.testing.assert_allclose(jnp.stack(outs), full, rtol=1e-5, atol=1e-5)
 
 
-def test_attend_ring_equals_full_sequence(mods):
+@pytest.mark.parametrize("ring", ["sdpa", "reduce"])
+def test_attend_ring_equals_full_sequence(mods, ring):
     """One frame at a time against a token-major ring (written first, then read in place) ==
-    banded attention over all frames; the ring here is smaller than the sequence, so it wraps."""
-    mod, n, total = mods["temporal"], 8, 9
+    banded attention over all frames; the ring here is smaller than the sequence, so it wraps.
+    Both ring paths (``ring``: ``attend`` or ``attend_one_query``), same parameters."""
+    mod, n, total = nnx.clone(mods["temporal"]), 8, 9
+    mod.ring = ring
     x = jax.random.normal(jax.random.key(7), (total, n, D))
     full = mod(x, jnp.arange(total))
     ring_k = jnp.zeros((n, WINDOW, HEADS, D // HEADS))
@@ -181,6 +185,35 @@ def test_attend_ring_equals_full_sequence(mods):
     np.testing.assert_allclose(jnp.stack(outs), full, rtol=1e-5, atol=1e-5)
     with pytest.raises(ValueError, match="joint=False"):
         mods["joint"].attend_ring(jnp.zeros((3, HEADS, D // HEADS)), jnp.int32(0), ring_k[:3], ring_v[:3], pos)
+
+
+@given(seed=st.integers(0, 1000), bits=st.integers(1, 2**7 - 1), dtype=st.sampled_from(["float32", "bfloat16"]))
+@settings(max_examples=12, deadline=None)
+def test_attend_one_query_equals_attend(seed, bits, dtype):
+    """The ring's "reduce" path: one query per sequence in the ring's [N, S, H, Dh] layout ==
+    ``attend`` with a query length of 1; masked slots (filled with large junk) are ignored. bf16:
+    ``attend`` rounds its probabilities to bf16 and this keeps them in fp32, so a looser bound."""
+    dt = jnp.dtype(dtype)
+    key_mask = jnp.asarray([(bits >> i) & 1 == 1 for i in range(7)])
+    kq, kk, kv = jax.random.split(jax.random.key(seed), 3)
+    q = jax.random.normal(kq, (5, HEADS, 16)).astype(dt)
+    k = jnp.where(key_mask[None, :, None, None], jax.random.normal(kk, (5, 7, HEADS, 16)), 40.0).astype(dt)
+    v = jnp.where(key_mask[None, :, None, None], jax.random.normal(kv, (5, 7, HEADS, 16)), -9.0).astype(dt)
+    out = jax.jit(attend_one_query)(q, k, v, key_mask)
+    chex.assert_shape(out, q.shape)
+    assert out.dtype == dt
+    ref = attend(q[:, None], k, v, key_mask[None, None, None])[:, 0]
+    tol = {"float32": 1e-5, "bfloat16": 2e-2}[dtype]
+    np.testing.assert_allclose(out.astype(jnp.float32), ref.astype(jnp.float32), rtol=tol, atol=tol)
+    # the fp32 result of bf16 inputs: within bf16 rounding of the output
+    if dtype == "bfloat16":
+        f32 = attend_one_query(*(a.astype(jnp.float32) for a in (q, k, v)), key_mask)
+        np.testing.assert_allclose(out.astype(jnp.float32), f32, rtol=1e-2, atol=1e-2)
+
+
+def test_ring_attention_name_is_checked():
+    with pytest.raises(ValueError, match=r"ring: expected one of \('sdpa', 'reduce'\), got 'bogus'"):
+        TemporalAttention(D, HEADS, WINDOW, 10_000.0, joint=False, ring="bogus", rngs=nnx.Rngs(0))
 
 
 def test_attend_impls_and_fallback():

@@ -178,6 +178,29 @@ def test_ring_segments_read_only_filled_slots_and_compute_the_same(params, tctx,
         wm.rollout_candidates(params, z, ctx, chunks, ALL, ring_segments=0)
 
 
+def test_ring_attention_reduce_computes_the_same(params):
+    # WorldModelConfig.ring_attention / steer_latency --ring-attention: the same parameters through
+    # attention.attend_one_query instead of attention.attend give the same rollouts
+    tctx, h = 3, 8  # 2 context frames + 8 steps: the 8-slot ring wraps
+    z = latents(tctx, 11)
+    base = controls(tctx - 1 + h, tctx, seed=11)
+    chunks = jnp.stack([base["actions"][tctx - 1 :] * s for s in (1.0, -0.5, 2.0)])
+    ctx = dict(base, actions=base["actions"][: tctx - 1])
+    cfg = dataclasses.replace(CFG, ring_attention="reduce")
+    graphdef, _ = nnx.split(wm.WorldModel(cfg, rngs=nnx.Rngs(0)))
+    reduce = ModelParams(graphdef=graphdef, state=params.state)
+    assert reduce.merge().blocks.temporal.ring == "reduce" and params.merge().blocks.temporal.ring == "sdpa"
+    ref = jax.jit(wm.rollout_candidates)(params, z, ctx, chunks, ALL)
+    out = jax.jit(wm.rollout_candidates)(reduce, z, ctx, chunks, ALL)
+    np.testing.assert_allclose(out, ref, rtol=1e-5, atol=1e-5)
+    segmented = jax.jit(functools.partial(wm.rollout_candidates, ring_segments=3))(reduce, z, ctx, chunks, ALL)
+    np.testing.assert_allclose(segmented, ref, rtol=1e-5, atol=1e-5)
+    assert not np.allclose(ref[0], ref[1], atol=1e-3)
+    # the single-candidate cached rollout uses the ring's path too
+    np.testing.assert_allclose(jax.jit(wm.rollout)(reduce, z, base, ALL), jax.jit(wm.rollout)(params, z, base, ALL),
+                               rtol=1e-5, atol=1e-5)
+
+
 def test_rollout_traces_once(params):
     @jax.jit
     @chex.assert_max_traces(n=1)
@@ -206,6 +229,8 @@ def test_bad_inputs_raise_clear_errors(params):
         wm.WorldModelConfig(embodiment="spot")
     with pytest.raises(ValueError, match="d_model"):
         wm.WorldModelConfig(d_model=36, heads=4)
+    with pytest.raises(ValueError, match=r"WorldModelConfig.ring_attention: expected one of \('sdpa', 'reduce'\), got 'bogus'"):
+        wm.WorldModelConfig(ring_attention="bogus")
 
 
 def test_config_matches_tokenizer():

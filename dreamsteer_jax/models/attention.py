@@ -13,8 +13,9 @@ Mask rules (declared once, used by training and cached inference alike):
 
 RoPE is relative, so cached keys keep the absolute time index they were rotated with.
 All attention in the package goes through ``attend`` (``jax.nn.dot_product_attention``: cuDNN's
-fused kernel on GPU where it applies, XLA elsewhere); ``MultiHeadAttention`` is the plain
-masked variant the policy and the text encoder use (``models.encoders`` re-exports it).
+fused kernel on GPU where it applies, XLA elsewhere), except the one-query ring attention of
+incremental decoding when asked for ``ring="reduce"`` (``attend_one_query``); ``MultiHeadAttention``
+is the plain masked variant the policy and the text encoder use (``models.encoders`` re-exports it).
 """
 
 from __future__ import annotations
@@ -122,6 +123,38 @@ def attend_keys(
     if use_cudnn(impl, q, k):
         return attend_present_first(q, k, v, key_mask, "cudnn")
     return attend(q, k, v, key_mask[None, None, None, :], "xla")
+
+
+RING_ATTENTION = ("sdpa", "reduce")  # TemporalAttention.attend_ring paths (WorldModelConfig.ring_attention)
+MASKED_LOGIT = -0.7 * float(jnp.finfo(jnp.float32).max)  # finite, as jax.nn.dot_product_attention's
+
+
+def attend_one_query(
+    q: Float[Array, "N H Dh"],
+    k: Float[Array, "N S H Dh"],
+    v: Float[Array, "N S H Dh"],
+    key_mask: Bool[Array, "S"],
+) -> Float[Array, "N H Dh"]:
+    """One query per sequence (N sequences, e.g. one per token position) against S keys each,
+    in the KV ring's own token-major layout; ``key_mask`` True = may attend, shared by all N
+    sequences, >= 1 True. Equals ``attend(q[:, None], k, v, key_mask[None, None, None])[:, 0]``
+    up to rounding.
+
+    Written as elementwise products and reductions instead of ``attend``'s einsums: with a query
+    length of 1 there is nothing for a matmul to reuse, and the einsum form ('BTNH,BSNH->BNTS')
+    makes XLA move K and V into a head-major layout (transposing copies) and read them more
+    than once. Here logits [N, S, H] = sum over Dh of q * k and out = sum over S of p * v, each a
+    single read of K (resp. V) in place. Products are accumulated, and the softmax over S taken,
+    in float32 (as ``attend``'s); the result has q's dtype. Where ``attend`` rounds the
+    probabilities to the values' dtype before the second product, this keeps them in float32."""
+    chex.assert_rank([q, k, v, key_mask], [3, 4, 4, 1])
+    chex.assert_equal_shape([k, v])
+    f32 = jnp.float32
+    scale = 1.0 / float(q.shape[-1]) ** 0.5
+    logits = jnp.sum(q[:, None].astype(f32) * k.astype(f32), axis=-1) * scale  # [N, S, H]
+    logits = jnp.where(key_mask[None, :, None], logits, MASKED_LOGIT)
+    p = jax.nn.softmax(logits, axis=1)  # over S
+    return jnp.sum(p[..., None] * v.astype(f32), axis=1).astype(q.dtype)  # [N, H, Dh]
 
 
 # ---------------------------------------------------------------------------------- modules
@@ -252,10 +285,13 @@ class TemporalAttention(nnx.Module):
     """
 
     def __init__(
-        self, dim: int, num_heads: int, window: int, rope_base: float, joint: bool, *, impl: str | None = None, rngs: nnx.Rngs
+        self, dim: int, num_heads: int, window: int, rope_base: float, joint: bool, *, impl: str | None = None,
+        ring: str = "sdpa", rngs: nnx.Rngs
     ):
+        if ring not in RING_ATTENTION:
+            raise ValueError(f"TemporalAttention ring: expected one of {RING_ATTENTION}, got {ring!r}")
         self.heads = Heads(dim, num_heads, rngs=rngs)
-        self.window, self.rope_base, self.joint, self.impl = window, rope_base, joint, impl
+        self.window, self.rope_base, self.joint, self.impl, self.ring = window, rope_base, joint, impl, ring
 
     def project(self, x: Float[Array, "T N D"], t_pos: Int[Array, "T"], fused: tuple | None = None):
         """Rotated queries, keys and values of a chunk, each [T, N, H, Dh]; ``fused``: optional
@@ -293,10 +329,13 @@ class TemporalAttention(nnx.Module):
     ) -> Float[Array, "N D"]:
         """One frame's per-token queries against a token-major ring of keys/values that already
         holds the frame itself (incremental decoding; ``joint=False`` only). The ring is read in
-        place: no concatenation, no transpose."""
+        place: no concatenation. ``ring`` (constructor): "sdpa" = ``attend`` with a query length
+        of 1; "reduce" = ``attend_one_query`` (no transposes, one read of K and of V)."""
         if self.joint:
             raise ValueError("attend_ring: per-token temporal attention only (joint=False)")
         mask = banded_causal(q_pos[None], ring_pos, self.window)  # [1, S]
+        if self.ring == "reduce":
+            return self.heads.out(attend_one_query(q, ring_k, ring_v, mask[0]))
         o = attend(q[:, None], ring_k, ring_v, mask[None, None], self.impl)  # [N, 1, H, Dh]
         return self.heads.out(o[:, 0])
 

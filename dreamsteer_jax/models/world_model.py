@@ -52,7 +52,14 @@ from flax import nnx
 from jaxtyping import Array, Bool, Float, Int
 
 from dreamsteer_jax.models import ModelParams
-from dreamsteer_jax.models.attention import CrossAttention, KVRing, SpatialAttention, TemporalAttention, grid_positions
+from dreamsteer_jax.models.attention import (
+    RING_ATTENTION,
+    CrossAttention,
+    KVRing,
+    SpatialAttention,
+    TemporalAttention,
+    grid_positions,
+)
 from dreamsteer_jax.models.tokenizers import (
     Controls,
     ControlTokenizer,
@@ -85,6 +92,10 @@ class WorldModelConfig:
     # probe of the sim tokenizer's latents finds the patch row/col to about one patch). Zero-
     # initialised, so switching it on for a warm start begins from the same predictions.
     patch_embed: bool = False
+    # TemporalAttention.attend_ring, the one-frame temporal attention of the cached rollouts over
+    # the KV ring: "sdpa" = attention.attend (einsums, query length 1); "reduce" =
+    # attention.attend_one_query (elementwise products and reductions in the ring's layout)
+    ring_attention: str = "sdpa"
 
     def __post_init__(self):
         for f in ("num_views", "grid", "latent_dim", "d_model", "layers", "heads", "context", "control_dim"):
@@ -98,6 +109,8 @@ class WorldModelConfig:
         get_embodiment(self.embodiment)
         if self.attention_impl not in (None, "xla", "cudnn"):
             raise ValueError(f"WorldModelConfig.attention_impl: expected None, 'xla' or 'cudnn', got {self.attention_impl!r}")
+        if self.ring_attention not in RING_ATTENTION:
+            raise ValueError(f"WorldModelConfig.ring_attention: expected one of {RING_ATTENTION}, got {self.ring_attention!r}")
 
     @property
     def num_patches(self) -> int:
@@ -162,7 +175,8 @@ class Block(nnx.Module):
         d, h, b, impl = cfg.d_model, cfg.heads, cfg.rope_base, cfg.attention_impl
         norm = lambda: nnx.LayerNorm(d, rngs=rngs)  # noqa: E731
         self.n_spatial, self.spatial = norm(), SpatialAttention(d, h, b, impl=impl, rngs=rngs)
-        self.n_temporal, self.temporal = norm(), TemporalAttention(d, h, cfg.context, b, joint=False, impl=impl, rngs=rngs)
+        self.n_temporal, self.temporal = norm(), TemporalAttention(d, h, cfg.context, b, joint=False, impl=impl,
+                                                                  ring=cfg.ring_attention, rngs=rngs)
         self.n_ctl, self.ctl_temporal = norm(), TemporalAttention(d, h, cfg.context, b, joint=True, impl=impl, rngs=rngs)
         self.n_ctl_mlp, self.ctl_mlp = norm(), FeedForward(d, cfg.mlp_ratio, rngs=rngs)
         self.n_cross_q, self.n_cross_kv, self.cross = norm(), norm(), CrossAttention(d, h, impl=impl, rngs=rngs)
