@@ -216,6 +216,31 @@ def fingerprint(path: str | os.PathLike | None, preset: str) -> str:
     return digest.hexdigest()[:16]
 
 
+def differing_components(a: str | os.PathLike | None, b: str | os.PathLike | None, preset: str) -> list[str]:
+    """The ``COMPONENTS`` in which two bundles (None: the shipped one of ``preset``) differ: in any
+    parameter array (compared exactly, after loading as float32) or in the component's config. Bundle
+    files differ whenever a component is saved again, so ``fingerprint`` alone cannot tell whether
+    a table row measured on one bundle holds for another; a method that reads none of the returned
+    components runs the same on both."""
+    import numpy as np
+
+    loaded = []
+    for path in (a, b):
+        path = Path(path) if path is not None else bundled_path(preset)
+        cfg = bundle_config(path, preset)
+        stored = read_manifest(path, cfg).get("param_dtype", "float32")
+        loaded.append((cfg, {c: nnx.state(load_component(path, cfg, c, stored)) for c in COMPONENTS}))
+    (cfg_a, mods_a), (cfg_b, mods_b) = loaded
+    out = []
+    for c in COMPONENTS:
+        la, lb = jax.tree.leaves(mods_a[c]), jax.tree.leaves(mods_b[c])
+        same = (_component_cfg(cfg_a, c) == _component_cfg(cfg_b, c) and len(la) == len(lb)
+                and all(x.shape == y.shape and np.array_equal(np.asarray(x), np.asarray(y)) for x, y in zip(la, lb)))
+        if not same:
+            out.append(c)
+    return out
+
+
 def has_bundle(path: str | os.PathLike | None, preset: str) -> bool:
     path = Path(path) if path is not None else bundled_path(preset)
     return (path / "bundle.json").exists() and all((path / c).is_dir() for c in COMPONENTS)

@@ -93,6 +93,20 @@ def test_fingerprint_follows_the_files_not_the_folder(tmp_path):
     assert bundle.fingerprint(src, "tiny") != bundle.fingerprint(tmp_path / "b", "tiny")
 
 
+def test_differing_components_names_only_the_component_whose_weights_changed(tmp_path):
+    a, b = tmp_path / "a", tmp_path / "b"
+    bundle.save_random_bundle(a, "tiny", seed=0)
+    bundle.save_random_bundle(b, "tiny", seed=1)
+    assert bundle.differing_components(a, b, "tiny") == list(bundle.COMPONENTS)
+    for c in bundle.COMPONENTS:  # b keeps its own world model only: saved again, same weights elsewhere
+        if c != "world_model":
+            shutil.rmtree(b / c)
+            shutil.copytree(a / c, b / c)
+    assert bundle.differing_components(a, b, "tiny") == ["world_model"]
+    assert bundle.differing_components(a, a, "tiny") == []
+    assert bundle.fingerprint(a, "tiny") != bundle.fingerprint(b, "tiny")
+
+
 def test_proposal_count_parts_are_told_apart_by_method_and_k(tmp_path):
     args = st.Args(results=str(tmp_path), k_trials=4, resume=True)
     rows = [{**_row(m, obj="mustard"), "k": k} for m in ("full", "policy+steer") for k in (1, 3)]
