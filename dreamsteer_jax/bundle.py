@@ -186,14 +186,21 @@ def compact_bundle(path: str | os.PathLike, preset: str, dtype: str = "bfloat16"
     write_manifest(path, cfg, extra={**manifest_records(manifest), "param_dtype": dtype})
 
 
+def load_modules(path: str | os.PathLike | None, preset: str, overrides: tuple[str, ...] | list[str] = ()
+                 ) -> tuple[Config, dict[str, nnx.Module]]:
+    """The bundle's config (``bundle_config``, ``overrides`` on top) and each of its ``COMPONENTS`` as a
+    float32 module (``load_component``); default path: the one shipped for ``preset``."""
+    path = Path(path) if path is not None else bundled_path(preset)
+    cfg = bundle_config(path, preset, overrides)
+    stored = read_manifest(path, cfg).get("param_dtype", "float32")
+    return cfg, {c: load_component(path, cfg, c, stored) for c in COMPONENTS}
+
+
 def load_bundle(path: str | os.PathLike | None, preset: str, overrides: tuple[str, ...] | list[str] = ()
                 ) -> tuple[Config, SteerSystem, SteerParams]:
     """Loads a bundle (default: the one shipped for ``preset``) into a steering system, with the
     config it was built with (``bundle_config``; ``overrides`` are applied on top)."""
-    path = Path(path) if path is not None else bundled_path(preset)
-    cfg = bundle_config(path, preset, overrides)
-    stored = read_manifest(path, cfg).get("param_dtype", "float32")
-    modules = {c: load_component(path, cfg, c, stored) for c in COMPONENTS}
+    cfg, modules = load_modules(path, preset, overrides)
     policy, policy_params = policy_lib.FlowPolicy.from_model(modules["policy"])
     critic, value_params = value_lib.ValueCritic.from_model(modules["value"])
     system = SteerSystem(policy=policy, vision=vision_lib.ConvTokenizer(cfg.vision), value=critic)
@@ -224,16 +231,10 @@ def differing_components(a: str | os.PathLike | None, b: str | os.PathLike | Non
     components runs the same on both."""
     import numpy as np
 
-    loaded = []
-    for path in (a, b):
-        path = Path(path) if path is not None else bundled_path(preset)
-        cfg = bundle_config(path, preset)
-        stored = read_manifest(path, cfg).get("param_dtype", "float32")
-        loaded.append((cfg, {c: nnx.state(load_component(path, cfg, c, stored)) for c in COMPONENTS}))
-    (cfg_a, mods_a), (cfg_b, mods_b) = loaded
+    (cfg_a, mods_a), (cfg_b, mods_b) = load_modules(a, preset), load_modules(b, preset)
     out = []
     for c in COMPONENTS:
-        la, lb = jax.tree.leaves(mods_a[c]), jax.tree.leaves(mods_b[c])
+        la, lb = jax.tree.leaves(nnx.state(mods_a[c])), jax.tree.leaves(nnx.state(mods_b[c]))
         same = (_component_cfg(cfg_a, c) == _component_cfg(cfg_b, c) and len(la) == len(lb)
                 and all(x.shape == y.shape and np.array_equal(np.asarray(x), np.asarray(y)) for x, y in zip(la, lb)))
         if not same:

@@ -48,7 +48,7 @@ class Args:
     episode_repeats: int = 1  # timed closed-loop runs per batch size (after the compiling one)
     env_chunk: int | None = 128  # closed loop: environments run at once inside the program (None: all;
     # the sim preset needs ~300 MB each: 1024 at once ran out of memory on an H200, and chunks of 256
-    # on an 80 GB H100 (a 68.3 GiB allocation); 128 at once: about half that, not yet run on a GPU)
+    # on an 80 GB H100 (a 68.3 GiB allocation); 1024 in chunks of 128 ran on an H200, results/latency_closed_loop_1024.md)
     stages: tuple[str, ...] = STAGES  # which of STAGES to time (empty: closed loop only)
     # "path=value" config edits, e.g. steer.world_model_dtype=bfloat16 (a bf16 rollout: half its memory)
     override: tuple[str, ...] = ()
