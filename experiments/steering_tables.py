@@ -19,7 +19,10 @@ in traced flags share one compiled program; the oracles (true-simulator rollouts
 A run cut short (e.g. by a GPU call's time limit) keeps the methods it finished; ``--resume``
 continues it: the methods (or K) whose rows the table file in ``--results`` already holds are not
 rerun, provided that file was measured with the same weights (``bundle.fingerprint``) and trial
-counts; ``meta.parts`` then records where and when each earlier part ran.
+counts; ``meta.parts`` then records where and when each earlier part ran. With ``--reuse-from OLD``
+it also continues a file measured with the bundle in folder OLD, keeping only the rows of methods
+that read none of the components the two bundles differ in (``METHOD_READS``,
+``bundle.differing_components``): their episodes are the same on both.
 """
 
 from __future__ import annotations
@@ -53,6 +56,27 @@ RESUME_FIELDS = {"ood_objects": ("preset", "trials", "oracle_trials", "seed"),
 K_METHODS = ("policy+steer", "full")
 TABLE_K = 5  # policy samples per step in Tables 2 and 3 (method.md)
 PROPOSAL_KEY = ("method", "k")  # what tells one measured row of proposal_count from another
+# The bundle components (bundle.COMPONENTS) each method's closed-loop episodes read; a row measured on
+# an earlier bundle holds for this one when its method reads none of the components that changed.
+_EVERY = frozenset({"tokenizer", "world_model", "policy", "value"})
+METHOD_READS: dict[str, frozenset[str]] = {
+    # scorer "none", first policy sample; the policy encodes images with its own encoder, not the tokenizer
+    "policy": frozenset({"policy"}),
+    # scorer "none": a uniform pick among the policy samples and the primitives
+    "random": frozenset({"policy"}),
+    "policy+steer": _EVERY,
+    # its policy slots are masked out of the argmax, but the samples still ride in the batched
+    # rollout and scoring: counted, conservatively
+    "primitives+steer": _EVERY,
+    "full": _EVERY,
+    # true-simulator frames (the current one too: no encode/decode) scored by the learned value
+    "oracle_world": frozenset({"policy", "value"}),
+    # true rollout; the value's scores are computed but replaced by the privileged progress gain
+    "oracle_all": frozenset({"policy"}),
+}
+# Config fields besides the four models' that shape every episode: two bundles that differ in one
+# share no rows (the env and the steering settings are read from the bundle's config)
+EPISODE_CONFIG = ("env", "steer", "execute_steps")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -81,6 +105,9 @@ class Args:
     # only these methods of ood_objects / instruction_following (None: all); e.g. after retraining
     # only the world model, the methods that use it ("full", "policy+steer", "primitives+steer")
     methods: tuple[str, ...] | None = None
+    # with --resume: the folder of the bundle an earlier table file was measured with; its rows of
+    # methods that read no component in which that bundle differs from --checkpoints are kept
+    reuse_from: str | None = None
 
 
 def env_batch(batch: int, max_samples: int, max_lanes: int) -> int:
@@ -192,30 +219,85 @@ def write_table(name: str, rows: list[dict], summary: dict, meta: dict, results:
         print(f"skipped {name}.png: {e}", flush=True)
 
 
-def earlier_part(args: Args, name: str, bundle_id: str, key: str = "method"):
+@dataclasses.dataclass(frozen=True)
+class EarlierBundle:
+    """The bundle ``--reuse-from`` names: its ``bundle.fingerprint`` and the ``bundle.COMPONENTS``
+    in which it differs from this run's (``bundle.differing_components``)."""
+
+    fingerprint: str
+    changed: frozenset[str]
+
+
+def earlier_bundle(args: Args) -> EarlierBundle | None:
+    """The ``--reuse-from`` bundle (None without it), read before anything compiles. ValueError for
+    ``--reuse-from`` without ``--resume``, a folder that holds no bundle, or a bundle whose episode
+    settings (``EPISODE_CONFIG``: env, steering, execute_steps) differ from this one's, naming the
+    first differing field (then no method's episodes are the same)."""
+    if args.reuse_from is None:
+        return None
+    from dreamsteer_jax.bundle import bundle_config, bundled_path, differing_components, fingerprint, has_bundle
+
+    if not args.resume:
+        raise ValueError("Args.reuse_from: only with --resume (it names the bundle of the table files to continue)")
+    if not has_bundle(args.reuse_from, args.preset):
+        raise ValueError(f"Args.reuse_from: {args.reuse_from!r} holds no checkpoint bundle "
+                         "(bundle.json and a folder per component)")
+    this = args.checkpoints if args.checkpoints is not None else bundled_path(args.preset)
+    cfgs = [dataclasses.asdict(bundle_config(p, args.preset)) for p in (args.reuse_from, this)]
+    for field in EPISODE_CONFIG:
+        old, new = (c[field] for c in cfgs)
+        if old != new:
+            sub = next((k for k in old if old[k] != new[k]), None) if isinstance(old, dict) else None
+            where, old, new = (f"{field}.{sub}", old[sub], new[sub]) if sub else (field, old, new)
+            raise ValueError(f"Args.reuse_from: {args.reuse_from} was built with config.{where}={old!r}, "
+                             f"{this} with {new!r}: no method's episodes carry over")
+    return EarlierBundle(fingerprint(args.reuse_from, args.preset),
+                         frozenset(differing_components(args.reuse_from, this, args.preset)))
+
+
+def earlier_part(args: Args, name: str, bundle_id: str, key: str = "method", reuse: EarlierBundle | None = None):
     """What ``--resume`` continues from: (rows, parts, summary) of table ``name`` in ``--results``,
     i.e. its measured rows (not the pooled "average" ones), the provenance of each earlier part
     (commit, device, date, wall, and the ``key`` values it measured) and its summary; ``([], [], {})``
     without ``--resume`` or a file. Refuses a file measured with other weights or another
     ``RESUME_FIELDS`` value, naming the field and both values. ``key`` names the row field (or
-    fields, joined with "@") that tells one measured part from another."""
+    fields, joined with "@") that tells one measured part from another.
+
+    Given ``reuse`` (``earlier_bundle``), a file measured with that bundle is accepted too: only the
+    rows whose method reads none of ``reuse.changed`` (``METHOD_READS``) are returned (one printed
+    line says which were kept and which dropped), every part names the bundle it measured with
+    (``"bundle"``) and lists only kept keys, and the summary is ``{}`` (its wall times count the
+    dropped methods too; each part keeps its own wall)."""
     path = Path(args.results) / f"{name}.json"
     if not (args.resume and path.exists()):
         return [], [], {}
     payload = json.loads(path.read_text())
     meta = payload["meta"]
+    reused = reuse is not None and meta.get("bundle") == reuse.fingerprint != bundle_id
     then = {"bundle": meta.get("bundle"), **meta.get("config", {})}
-    now = json.loads(json.dumps({"bundle": bundle_id, **dataclasses.asdict(args)}))  # tuples as JSON lists
+    measured_with = reuse.fingerprint if reused else bundle_id
+    now = json.loads(json.dumps({"bundle": measured_with, **dataclasses.asdict(args)}))  # tuples as JSON lists
     for field in ("bundle",) + RESUME_FIELDS[name]:
         if then.get(field) != now[field]:
             raise ValueError(f"--resume: {path} was measured with {field}={then.get(field)!r}, this run has "
                              f"{field}={now[field]!r}; run without --resume or into another --results")
     rows = [r for r in payload["rows"] if r.get("object") != "average"]
     parts = list(meta.get("parts", []))
+    own = {k: meta.get(k) for k in ("commit", "dirty", "device", "date", "wall_s")}
+    if reused:
+        methods = dict.fromkeys(r["method"] for r in rows)
+        stale = {m: sorted(METHOD_READS[m] & reuse.changed) for m in methods}
+        stale = {m: c for m, c in stale.items() if c}
+        print(f"{name}: reusing the rows of {[m for m in methods if m not in stale]} from bundle {reuse.fingerprint} "
+              f"(differs from this one in {sorted(reuse.changed)}); dropped: "
+              + (", ".join(f"{m} (reads {'+'.join(c)})" for m, c in stale.items()) or "none"), flush=True)
+        rows = [r for r in rows if r["method"] not in stale]
+        kept = {_part_key(r, key) for r in rows}
+        parts = [{"bundle": reuse.fingerprint, **p, "measured": [v for v in p["measured"] if v in kept]} for p in parts]
+        own["bundle"] = reuse.fingerprint
     earlier = {v for p in parts for v in p["measured"]}
-    parts.append({**{k: meta.get(k) for k in ("commit", "dirty", "device", "date", "wall_s")},
-                  "measured": sorted({_part_key(r, key) for r in rows} - earlier)})
-    return rows, parts, payload["summary"]
+    parts.append({**own, "measured": sorted({_part_key(r, key) for r in rows} - earlier)})
+    return rows, parts, {} if reused else payload["summary"]
 
 
 def _part_key(row: dict, key: str | tuple[str, ...]):
@@ -273,6 +355,7 @@ def main(args: Args) -> None:
         raise ValueError(f"Args.methods: expected names among {LEARNED + ORACLES}, got unknown {unknown}")
     if "proposal_count" in args.tables and not all(n >= 1 for n in args.k_slots + args.ks):
         raise ValueError(f"Args.ks and Args.k_slots: expected K >= 1, got ks={args.ks}, k_slots={args.k_slots}")
+    reuse = earlier_bundle(args)
     cfg, system, params = load_bundle(args.checkpoints, args.preset)
     bundle_id = fingerprint(args.checkpoints, args.preset)
     tok = text_lib.Tokenizer.from_config(cfg.policy.text)
@@ -290,7 +373,7 @@ def main(args: Args) -> None:
         env = make_env("heldout_ood", cfg.env)
         objs = [o for o in ("phone", "mustard", "whiteboard_eraser", "blue_tape") if o in env.object_names]
         eps = pick_episodes(env, args.seed, args.trials, objs)
-        prior, parts, prior_summary = earlier_part(args, "ood_objects", bundle_id)
+        prior, parts, prior_summary = earlier_part(args, "ood_objects", bundle_id, reuse=reuse)
         walls = {"learned": prior_summary.get("wall_learned_s", 0.0),
                  "oracles": prior_summary.get("wall_oracles_s", 0.0)}
 
@@ -315,7 +398,7 @@ def main(args: Args) -> None:
         env = make_env("instruction_following", cfg.env)
         targets = [o for o in ("sponge", "banana", "pencil_case", "apple") if o in env.object_names]
         eps = pick_episodes(env, args.seed + 1, args.trials, targets)
-        prior, parts, prior_summary = earlier_part(args, "instruction_following", bundle_id)
+        prior, parts, prior_summary = earlier_part(args, "instruction_following", bundle_id, reuse=reuse)
         walls = {"learned": prior_summary.get("wall_s", 0.0)}
 
         def write_instr(rows):
@@ -345,7 +428,7 @@ def main(args: Args) -> None:
         from dreamsteer_jax.eval.closed_loop import run_episodes
         from dreamsteer_jax.steer.pipeline import method
 
-        rows, parts, _ = earlier_part(args, "proposal_count", bundle_id, key=PROPOSAL_KEY)
+        rows, parts, _ = earlier_part(args, "proposal_count", bundle_id, key=PROPOSAL_KEY, reuse=reuse)
         idx = eps[args.k_object]
         done = {(r["method"], r["k"]) for r in rows}
         todo = [(m, k) for m in args.k_methods for k in args.ks if (m, k) not in done]

@@ -2,6 +2,7 @@
 file measured with the same weights and trial counts; bundle.fingerprint names those weights."""
 
 import dataclasses
+import json
 import shutil
 
 import pytest
@@ -93,18 +94,89 @@ def test_fingerprint_follows_the_files_not_the_folder(tmp_path):
     assert bundle.fingerprint(src, "tiny") != bundle.fingerprint(tmp_path / "b", "tiny")
 
 
-def test_differing_components_names_only_the_component_whose_weights_changed(tmp_path):
-    a, b = tmp_path / "a", tmp_path / "b"
-    bundle.save_random_bundle(a, "tiny", seed=0)
-    bundle.save_random_bundle(b, "tiny", seed=1)
-    assert bundle.differing_components(a, b, "tiny") == list(bundle.COMPONENTS)
-    for c in bundle.COMPONENTS:  # b keeps its own world model only: saved again, same weights elsewhere
-        if c != "world_model":
-            shutil.rmtree(b / c)
-            shutil.copytree(a / c, b / c)
+@pytest.fixture(scope="module")
+def random_bundles(tmp_path_factory):
+    """Two tiny random bundle folders (seeds 0 and 1: every component differs), saved once (~15 s)."""
+    root = tmp_path_factory.mktemp("bundles")
+    for seed in (0, 1):
+        bundle.save_random_bundle(root / str(seed), "tiny", seed=seed)
+    return root / "0", root / "1"
+
+
+def _differing_only_in(own, base, other, out):
+    """A copy of bundle ``other`` that keeps its own ``own`` component only, the others copied from
+    ``base``: as if ``base`` were rebuilt retraining ``own`` alone (its files all differ from base's)."""
+    shutil.copytree(other, out)
+    for c in bundle.COMPONENTS:
+        if c != own:
+            shutil.rmtree(out / c)
+            shutil.copytree(base / c, out / c)
+    return out
+
+
+def test_differing_components_names_only_the_component_whose_weights_changed(tmp_path, random_bundles):
+    a, fresh = random_bundles
+    assert bundle.differing_components(a, fresh, "tiny") == list(bundle.COMPONENTS)
+    b = _differing_only_in("world_model", a, fresh, tmp_path / "b")
     assert bundle.differing_components(a, b, "tiny") == ["world_model"]
     assert bundle.differing_components(a, a, "tiny") == []
     assert bundle.fingerprint(a, "tiny") != bundle.fingerprint(b, "tiny")
+
+
+def test_method_reads_names_bundle_components_for_every_method():
+    assert set(st.METHOD_READS) == set(st.LEARNED + st.ORACLES)
+    assert all(reads <= set(bundle.COMPONENTS) for reads in st.METHOD_READS.values())
+
+
+def test_reuse_from_keeps_the_rows_of_methods_that_read_no_changed_component(tmp_path, random_bundles, capsys):
+    old, fresh = random_bundles
+    new = _differing_only_in("value", old, fresh, tmp_path / "new")  # only the value critic retrained
+    old_id, new_id = bundle.fingerprint(old, "tiny"), bundle.fingerprint(new, "tiny")
+    args = st.Args(checkpoints=str(new), preset="tiny", results=str(tmp_path), trials=4, resume=True,
+                   reuse_from=str(old))
+    reuse = st.earlier_bundle(args)
+    assert reuse == st.EarlierBundle(old_id, frozenset({"value"}))
+    methods = list(st.LEARNED + st.ORACLES)
+    _write_part(args, tmp_path, old_id, methods, parts=[{"commit": "c0", "measured": ["full", "policy"]}])
+    rows, parts, summary = st.earlier_part(args, "ood_objects", new_id, reuse=reuse)
+    assert [r["method"] for r in rows] == ["policy", "random", "oracle_all"]
+    assert parts == [{"bundle": old_id, "commit": "c0", "measured": ["policy"]},
+                     {**parts[1], "bundle": old_id, "measured": ["oracle_all", "random"]}]
+    assert summary == {}  # its wall times count the dropped methods too
+    assert ("ood_objects: reusing the rows of ['policy', 'random', 'oracle_all'] from bundle " + old_id
+            + " (differs from this one in ['value']); dropped: policy+steer (reads value), primitives+steer "
+            "(reads value), full (reads value), oracle_world (reads value)") in capsys.readouterr().out
+    # (b) without --reuse-from the old bundle's file is refused as before
+    with pytest.raises(ValueError, match=f"measured with bundle='{old_id}'"):
+        st.earlier_part(dataclasses.replace(args, reuse_from=None), "ood_objects", new_id)
+    # (c) a file of any other bundle is refused even with it
+    _write_part(args, tmp_path, "b9", methods)
+    with pytest.raises(ValueError, match="measured with bundle='b9'"):
+        st.earlier_part(args, "ood_objects", new_id, reuse=reuse)
+    # a file of this run's bundle is continued as without --reuse-from
+    _write_part(args, tmp_path, new_id, ["policy", "full"])
+    assert st.earlier_part(args, "ood_objects", new_id, reuse=reuse) == st.earlier_part(args, "ood_objects", new_id)
+    # proposal_count's methods read every component: nothing of it carries over
+    meta = report.run_meta("proposal_count", "tiny", 0, 5.0, config=dataclasses.asdict(args), bundle=old_id)
+    report.write_results("proposal_count", [{**_row("full", obj="mustard"), "k": 1}], {}, meta, tmp_path)
+    rows, parts, _ = st.earlier_part(args, "proposal_count", new_id, key=st.PROPOSAL_KEY, reuse=reuse)
+    assert rows == [] and parts[-1]["measured"] == [] and parts[-1]["bundle"] == old_id
+
+
+def test_reuse_from_refuses_bad_input_before_anything_runs(tmp_path, random_bundles):
+    old, _ = random_bundles
+    args = st.Args(checkpoints=str(old), preset="tiny", results=str(tmp_path), resume=True, reuse_from=str(old))
+    with pytest.raises(ValueError, match="Args.reuse_from: only with --resume"):
+        st.main(dataclasses.replace(args, resume=False))
+    with pytest.raises(ValueError, match="holds no checkpoint bundle"):
+        st.earlier_bundle(dataclasses.replace(args, reuse_from=str(tmp_path / "nothing")))
+    other = tmp_path / "other"  # the same weights, episodes of another execute_steps
+    shutil.copytree(old, other)
+    manifest = json.loads((other / "bundle.json").read_text())
+    manifest["config"]["overrides"] = ["execute_steps=3"]
+    (other / "bundle.json").write_text(json.dumps(manifest))
+    with pytest.raises(ValueError, match=r"built with config.execute_steps=3, .* with 5: no method's episodes"):
+        st.earlier_bundle(dataclasses.replace(args, reuse_from=str(other)))
 
 
 def test_proposal_count_parts_are_told_apart_by_method_and_k(tmp_path):
@@ -126,8 +198,6 @@ def test_proposal_count_parts_are_told_apart_by_method_and_k(tmp_path):
 
 @pytest.mark.slow  # ~3 min of CPU compilation per run
 def test_proposal_count_sweeps_each_method_and_resumes_only_the_missing_k(tmp_path):
-    import json
-
     bundle.save_random_bundle(tmp_path / "bundle", "tiny")
     args = st.Args(checkpoints=str(tmp_path / "bundle"), preset="tiny", tables=("proposal_count",), ks=(1,),
                    k_trials=2, batch=2, k_slots=(2,), results=str(tmp_path))

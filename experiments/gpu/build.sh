@@ -6,6 +6,8 @@
 #   STAGES="build probe" T_BUILD=440 bash experiments/gpu/build.sh            # carry .whl
 #   STAGES="policy ood" BUNDLE=runs/sim_bundle bash experiments/gpu/build.sh  # carry .whl runs/sim_bundle
 #   STAGES="ood" BUNDLE=runs/sim_bundle PRIOR=runs/prior bash experiments/gpu/build.sh  # continue cut tables
+#   STAGES="ood" BUNDLE=runs/b2 PRIOR=runs/prior REUSE_FROM=runs/b1 bash experiments/gpu/build.sh  # b2 retrains
+#     b1's value only: keep PRIOR's (b1's) rows of the methods that read no changed component, rerun the rest
 #
 # Without "build", BUNDLE names a bundle folder carried to the machine. Everything lands in $OUT:
 # results.tar (the results/ files), log.txt, and for "build" the bundle as sim_bundle.tar.part-*
@@ -51,7 +53,8 @@ fi
 [ -n "${PRIOR:-}" ] && cp "$PRIOR"/*.json $R/
 # TABLE_METHODS: only these methods of Tables 2 and 3 (e.g. "full policy+steer" after retraining the world model)
 TABLES="python3 experiments/steering_tables.py --checkpoints $BUNDLE --results $R --batch ${TABLE_BATCH:-256}"
-TABLES="$TABLES ${PRIOR:+--resume} ${TABLE_METHODS:+--methods $TABLE_METHODS}"
+# REUSE_FROM: a carried bundle folder PRIOR's files were measured with (steering_tables.py --reuse-from)
+TABLES="$TABLES ${PRIOR:+--resume} ${REUSE_FROM:+--reuse-from $REUSE_FROM} ${TABLE_METHODS:+--methods $TABLE_METHODS}"
 # T_PROBE: on an H200 (2026-12-19) the first 64-state batch (two compiles) had not finished after 95 s
 has probe && stage ${T_PROBE:-200} python3 experiments/imagination_quality.py --checkpoints $BUNDLE \
   --states ${PROBE_STATES:-256} --results $R
