@@ -329,14 +329,17 @@ def paired_vs(rows, base: str = "policy", bits: str = "success_bits") -> dict:
     return out
 
 
-def average_rows(rows, key="successes"):
-    """Per-method pooled row over objects (the tables' "average" column)."""
+def average_rows(rows, counts=()):
+    """Per-method pooled row over objects (the tables' "average" column): trials, successes, rate and
+    ci95 of the pooled episodes, plus the pooled sum of each field in ``counts`` (e.g. "contacts")."""
     from dreamsteer_jax.eval.metrics import rate_row
 
     out = []
     for m in dict.fromkeys(r["method"] for r in rows):
         rs = [r for r in rows if r["method"] == m]
-        out.append({"method": m, "object": "average", **rate_row(sum(r[key] for r in rs), sum(r["trials"] for r in rs))})
+        out.append({"method": m, "object": "average", **rate_row(sum(r["successes"] for r in rs),
+                                                                 sum(r["trials"] for r in rs)),
+                    **{c: sum(r[c] for r in rs) for c in counts}})
     return out
 
 
@@ -403,18 +406,18 @@ def main(args: Args) -> None:
 
         def write_instr(rows):
             rows = [dict(r) for r in rows]
-            for r in rows:  # the paper's metric is contact / grasp attempt on the named object
+            avg = average_rows(rows, counts=("contacts",))
+            for r in rows + avg:  # the paper's metric is contact / grasp attempt on the named object
                 r.update({"contact_" + k: v for k, v in rate_row(r["contacts"], r["trials"]).items()
                           if k in ("rate", "ci95")})
-            avg = average_rows(rows, key="contacts")
-            summary = {r["method"]: {"contact_rate": r["rate"], "ci95": r["ci95"]} for r in avg}
+            summary = {r["method"]: {"contact_rate": r["contact_rate"], "ci95": r["contact_ci95"]} for r in avg}
             summary.update(paired_vs_policy=paired_vs(rows, bits="contact_bits"), wall_s=sum(walls.values()),
                            paper={"policy": 0.3875, "full": 0.5625})
             write_table("instruction_following", rows + avg, summary, meta("instruction_following", t0, parts),
                         args.results,
                         columns=["method", "object", "trials", "contacts", "contact_rate", "contact_ci95",
                                  "successes", "rate", "ci95", "mean_final_progress"],
-                        notes="`average` rows pool contacts (the paper's metric) over the four scenes.")
+                        notes="`average` rows pool the four scenes' episodes; contact is the paper's metric.")
             return summary
 
         rows = run_groups(env, system, params, cfg, tok, INSTRUCTION_RUN_ORDER, eps, o_trials, table_batch,

@@ -229,3 +229,11 @@ def test_paired_vs_policy_pairs_each_method_with_the_same_scenes_of_the_policy()
     assert set(got) == {"full", "oracle_all"}  # random has no per-episode outcomes (an older file)
     assert got["full"]["diff"] == 1 / 8 and (got["full"]["only_first"], got["full"]["only_second"]) == (1, 0)
     assert got["oracle_all"]["diff"] == 1 / 2 and got["oracle_all"]["pairs"] == 2
+
+
+def test_average_rows_pool_successes_and_the_named_counts_under_their_own_names():
+    rows = [_row("full", "phone", 1), _row("full", "mustard", 3), _row("policy", "phone", 0)]
+    full, policy = st.average_rows(rows, counts=("contacts",))
+    assert (full["object"], full["trials"], full["successes"], full["rate"], full["contacts"]) == ("average", 8, 4, 0.5, 4)
+    assert (policy["trials"], policy["successes"], policy["contacts"]) == (4, 0, 2)
+    assert "contacts" not in st.average_rows(rows)[0]

@@ -12,15 +12,15 @@ from __future__ import annotations
 from pathlib import Path
 
 TABLES = ("ood_objects", "instruction_following", "proposal_count")
-# per-object rows: (rate field, interval field, axis label); the pooled "average" rows carry the
-# table's metric in "rate" / "ci95" (steering_tables.average_rows)
+# (rate field, interval field, axis label) of each table's metric, per object and in the pooled
+# "average" rows alike (steering_tables.average_rows)
 METRIC = {"ood_objects": ("rate", "ci95", "success rate"),
           "instruction_following": ("contact_rate", "contact_ci95", "contact with the named object")}
 
 
 def _rate_and_interval(name: str, row: dict) -> tuple[float, list[float]]:
     rate, ci, _ = METRIC[name]
-    if row["object"] == "average":
+    if row["object"] == "average" and rate not in row:  # files before 2026-12-22 pooled the metric into "rate"
         rate, ci = "rate", "ci95"
     return row[rate], row[ci]
 
