@@ -72,3 +72,45 @@ def test_one_steered_episode_end_to_end(setup):
     np.testing.assert_allclose(chunked.scores, res.scores, rtol=1e-4, atol=1e-5)
     with pytest.raises(ValueError, match="num_samples: expected in \\[1, 2\\], got 3"):
         run_episodes(env, system, params, steer_cfg, cfg.execute_steps, tok, full, 1, num_samples=3)
+
+
+
+
+
+# The oracle program is another compile of minutes on 2 CPU cores (true rollouts of every candidate)
+@pytest.mark.parametrize("scorer", ["none", pytest.param("oracle", marks=pytest.mark.slow)])
+def test_each_table_method_reads_only_the_components_steering_tables_says(setup, tmp_path, scorer):
+    """steering_tables.METHOD_READS decides which rows of an earlier bundle's table hold for a new one
+    (``--reuse-from``): swapping in other weights for the components a method does not read must
+    leave its episodes exactly as they were. The tables' methods of one scorer run in one batch of 3
+    episodes (per-episode flags, cycled); every component is swapped in with each group of methods
+    that reads none of it (scorer "world_model": its methods read every component, nothing to check)."""
+    from test_benchmarks import load_script
+
+    st = load_script("experiments/steering_tables.py")
+    cfg, system, params, env = setup
+    save_random_bundle(tmp_path, "tiny", seed=1)
+    other = load_bundle(str(tmp_path), "tiny")[2]
+    field = {"tokenizer": "vision", "world_model": "world_model", "value": "value"}
+    for f in field.values():  # the swap changes the weights
+        assert not all(np.array_equal(a, b) for a, b in zip(jax.tree.leaves(getattr(params, f)),
+                                                             jax.tree.leaves(getattr(other, f)))), f
+    names = [n for group, s in st.OOD_RUN_ORDER if s == scorer for n in group]
+    cycled = [names[i % len(names)] for i in range(3)]
+    steer_cfg = method_config(names[0], max_samples=2)[0]
+    assert steer_cfg.scorer == scorer
+    tok = text_lib.Tokenizer.from_config(cfg.policy.text)
+
+    def episodes(p):
+        return run_episodes(env, system, p, steer_cfg, cfg.execute_steps, tok, [method(n)[1] for n in cycled], 3, seed=0)
+
+    # the components each cycled episode's method does not read, swapped together per distinct set
+    unread = [frozenset(field) - st.METHOD_READS[n] for n in cycled]
+    base = episodes(params)
+    for swap in set(unread):
+        swapped = episodes(params.replace(**{field[c]: getattr(other, field[c]) for c in swap}))
+        rows = [i for i, u in enumerate(unread) if swap <= u]
+        for out in ("success", "contact", "final_progress", "chosen_source"):
+            np.testing.assert_array_equal(getattr(swapped, out)[rows], getattr(base, out)[rows],
+                                          err_msg=f"{[cycled[i] for i in rows]} with other {sorted(swap)}")
+    assert set(names) <= set(cycled) and all(unread)
