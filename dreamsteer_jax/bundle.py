@@ -53,28 +53,30 @@ def _field_default(field: dataclasses.Field) -> Any:
     return dataclasses.MISSING
 
 
-def _first_difference(stored: Any, current: Any, path: str = "config") -> str | None:
-    """The first config field where a bundle's stored config (JSON) and the current one (a config
-    dataclass) differ. A field the bundle does not record was added to the code after the bundle
-    was written: it matches when the current value is that field's default (the behaviour the
-    bundle was trained with)."""
+def config_difference(stored: Any, current: Any, path: str = "config",
+                      sides: tuple[str, str] = ("bundle", "preset")) -> str | None:
+    """The first config field, at any depth, where a stored config (JSON: a bundle's manifest, or
+    ``dataclasses.asdict`` of a config) and a current one (a config dataclass) differ, as
+    ``"<path>: <sides[0]> has <stored>, <sides[1]> has <current>"``; None when they match. A field
+    the stored config does not record was added to the code after it was written: it matches when
+    the current value is that field's default (the behaviour the bundle was trained with)."""
     if dataclasses.is_dataclass(current) and isinstance(stored, dict):
         fields = {f.name: f for f in dataclasses.fields(current)}
         extra = sorted(set(stored) - set(fields))
         if extra:
-            return f"{path}.{extra[0]} (in the bundle only)"
+            return f"{path}.{extra[0]} (in the {sides[0]} only)"
         for name, field in sorted(fields.items()):
             value = getattr(current, name)
             if name not in stored:
                 if value == _field_default(field):
                     continue
-                return f"{path}.{name}: the bundle predates this field, the preset sets {value!r}"
-            d = _first_difference(stored[name], value, f"{path}.{name}")
+                return f"{path}.{name}: the {sides[0]} predates this field, the {sides[1]} sets {value!r}"
+            d = config_difference(stored[name], value, f"{path}.{name}", sides)
             if d:
                 return d
         return None
     current = json.loads(json.dumps(current))  # tuples -> lists, as stored
-    return None if stored == current else f"{path}: bundle has {stored!r}, preset has {current!r}"
+    return None if stored == current else f"{path}: {sides[0]} has {stored!r}, {sides[1]} has {current!r}"
 
 
 def write_manifest(out: str | os.PathLike, cfg: Config, components=COMPONENTS, extra: dict | None = None) -> Path:
@@ -100,7 +102,7 @@ def read_manifest(path: str | os.PathLike, cfg: Config, components: tuple[str, .
     a changed policy config can still lend its tokenizer, world model and value)."""
     manifest = read_versioned_json(path, "bundle.json", FORMAT_VERSION, "checkpoint bundle")
     for part in (CONFIG_PART[c] for c in components):
-        diff = _first_difference(manifest["config"].get(part), getattr(cfg, part), f"config.{part}")
+        diff = config_difference(manifest["config"].get(part), getattr(cfg, part), f"config.{part}")
         if diff:
             raise ValueError(f"checkpoint bundle '{path}' does not match preset {cfg.name!r}: {diff}")
     return manifest

@@ -235,7 +235,8 @@ def earlier_bundle(args: Args) -> EarlierBundle | None:
     first differing field (then no method's episodes are the same)."""
     if args.reuse_from is None:
         return None
-    from dreamsteer_jax.bundle import bundle_config, bundled_path, differing_components, fingerprint, has_bundle
+    from dreamsteer_jax.bundle import (bundle_config, bundled_path, config_difference, differing_components, fingerprint,
+                                       has_bundle)
 
     if not args.resume:
         raise ValueError("Args.reuse_from: only with --resume (it names the bundle of the table files to continue)")
@@ -243,14 +244,13 @@ def earlier_bundle(args: Args) -> EarlierBundle | None:
         raise ValueError(f"Args.reuse_from: {args.reuse_from!r} holds no checkpoint bundle "
                          "(bundle.json and a folder per component)")
     this = args.checkpoints if args.checkpoints is not None else bundled_path(args.preset)
-    cfgs = [dataclasses.asdict(bundle_config(p, args.preset)) for p in (args.reuse_from, this)]
+    old_cfg, new_cfg = (bundle_config(p, args.preset) for p in (args.reuse_from, this))
     for field in EPISODE_CONFIG:
-        old, new = (c[field] for c in cfgs)
-        if old != new:
-            sub = next((k for k in old if old[k] != new[k]), None) if isinstance(old, dict) else None
-            where, old, new = (f"{field}.{sub}", old[sub], new[sub]) if sub else (field, old, new)
-            raise ValueError(f"Args.reuse_from: {args.reuse_from} was built with config.{where}={old!r}, "
-                             f"{this} with {new!r}: no method's episodes carry over")
+        diff = config_difference(json.loads(json.dumps(dataclasses.asdict(old_cfg)[field])), getattr(new_cfg, field),
+                                 f"config.{field}", sides=(f"{args.reuse_from} (--reuse-from)", f"{this} (--checkpoints)"))
+        if diff:
+            raise ValueError(f"Args.reuse_from: the bundles' episode settings differ, so no method's episodes carry "
+                             f"over: {diff}")
     return EarlierBundle(fingerprint(args.reuse_from, args.preset),
                          frozenset(differing_components(args.reuse_from, this, args.preset)))
 

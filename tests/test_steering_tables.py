@@ -175,7 +175,11 @@ def test_reuse_from_refuses_bad_input_before_anything_runs(tmp_path, random_bund
     manifest = json.loads((other / "bundle.json").read_text())
     manifest["config"]["overrides"] = ["execute_steps=3"]
     (other / "bundle.json").write_text(json.dumps(manifest))
-    with pytest.raises(ValueError, match=r"built with config.execute_steps=3, .* with 5: no method's episodes"):
+    with pytest.raises(ValueError, match=r"no method's episodes carry over: config.execute_steps: .*other \(--reuse-from\) has 3, .* \(--checkpoints\) has 5$"):
+        st.earlier_bundle(dataclasses.replace(args, reuse_from=str(other)))
+    manifest["config"]["overrides"] = ["env.render.ambient=0.5"]  # a difference two levels down is named exactly
+    (other / "bundle.json").write_text(json.dumps(manifest))
+    with pytest.raises(ValueError, match=r"carry over: config.env.render.ambient: .*other \(--reuse-from\) has 0.5, "):
         st.earlier_bundle(dataclasses.replace(args, reuse_from=str(other)))
 
 
