@@ -7,11 +7,12 @@
 # Writes into the results dir given as $1 (default /tmp/results): sim_throughput.json/.md (physics+render
 # and physics control steps/s at 1024 and 4096 envs, first because it is the shortest), steer_latency.json/.md (paper
 # preset, 1 and 2 views), latency.json/.md (sim preset stages + closed loop), wm_train_throughput.json/.md,
+# value_train_cost.json/.md (a critic step: the update against the making of its pairs, sim preset),
 # and bench_log.txt (everything printed). Each stage runs under `timeout`; a stage cut short keeps the
 # results it wrote so far (both steer_latency and latency rewrite their file after every measurement).
-# Knobs (environment): T_SIM T_STEER T_LATENCY T_TRAIN (s), SIM_BATCHES, STEER_VIEWS, STEER_CALLS, STEER_VARIANTS,
-# LAT_ENVS, LAT_EPISODE_LENGTH, TRAIN_BATCH, EXTRA_STEER / EXTRA_LATENCY / EXTRA_TRAIN (more flags),
-# SIM_PRESET / STEER_PRESET / LAT_PRESET / TRAIN_PRESET (smoke test on CPU: all "tiny", SIM_BATCHES=2).
+# Knobs (environment): T_SIM T_STEER T_LATENCY T_TRAIN T_VALUE (s), SIM_BATCHES, STEER_VIEWS, STEER_CALLS, STEER_VARIANTS,
+# LAT_ENVS, LAT_EPISODE_LENGTH, TRAIN_BATCH, EXTRA_STEER / EXTRA_LATENCY / EXTRA_TRAIN / EXTRA_VALUE (more flags),
+# SIM_PRESET / STEER_PRESET / LAT_PRESET / TRAIN_PRESET / VALUE_PRESET (smoke test on CPU: all "tiny", SIM_BATCHES=2).
 set -o pipefail
 R=${1:-/tmp/results}
 mkdir -p "$R"
@@ -39,5 +40,7 @@ stage latency "${T_LATENCY:-90}" python3 experiments/latency.py --preset "${LAT_
   --episode-length "${LAT_EPISODE_LENGTH:-20}" --results "$R" ${EXTRA_LATENCY:-}
 stage wm_train_throughput "${T_TRAIN:-70}" python3 benchmarks/wm_train_throughput.py --preset "${TRAIN_PRESET:-paper}" \
   --batch "${TRAIN_BATCH:-2}" --results "$R" ${EXTRA_TRAIN:-}
+stage value_train_cost "${T_VALUE:-90}" python3 benchmarks/value_train_cost.py --preset "${VALUE_PRESET:-sim}" \
+  --results "$R" ${EXTRA_VALUE:-}
 say "done; files in $R:"
 ls -la "$R" | tee -a "$LOG"

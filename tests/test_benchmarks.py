@@ -607,3 +607,17 @@ def test_instruction_contrast_names_other_objects_and_scores_every_clip(tmp_path
     assert total["scene"] == "all" and total["clips"] == sum(r["clips"] for r in out["rows"][:-1]) > 0
     assert 0.0 <= out["summary"]["instruction_accuracy"] <= 1.0 and out["summary"]["chance_accuracy"] == 0.25
     assert out["meta"]["bundle"]
+
+
+def test_value_train_cost_times_each_part_of_a_critic_step(tmp_path):
+    vc = load_script("benchmarks/value_train_cost.py")
+    vc.main(vc.Args(preset="tiny", checkpoints=str(tmp_path / "none"), steps=2, results=str(tmp_path)))
+    data = read(tmp_path, "value_train_cost")
+    rows = {r["variant"]: r for r in data["rows"]}
+    assert list(rows) == ["host_pairs", "reconstruct", "imagine", "fit_cached", "fit_inline"]
+    assert all(r["median_ms"] > 0 and r["calls"] == 2 for r in rows.values())
+    summary = data["summary"]
+    assert summary["weights"] == "random" and summary["imagined_windows"] == max(1, round(0.3 * summary["batch"]))
+    assert summary["pair_share"] == pytest.approx(1 - rows["fit_cached"]["median_ms"] / rows["fit_inline"]["median_ms"])
+    with pytest.raises(ValueError, match="Args.steps: expected >= 1, got 0"):
+        vc.main(vc.Args(preset="tiny", steps=0, results=str(tmp_path)))
