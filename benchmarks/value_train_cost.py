@@ -19,9 +19,11 @@ of ``--override`` (default: the shipped sim critic's):
 
 Median per-call wall times (``steps`` calls after one untimed call); for the fit rows, the median
 interval between fit's requests for consecutive steps' batches over ``steps`` steps after the
-compiling one (fit keeps at most one update in flight, so in steady state one interval is one step). The summary's ``pair_share`` is
-1 - fit_cached / fit_inline: the share of a build step a perfect overlap of pair making with the
-update could save. Writes results/value_train_cost.json (+ .md).
+compiling one (fit keeps at most one update in flight, so in steady state one interval is one
+step). The summary's ``pair_share`` is 1 - fit_cached / fit_inline: the share of a build step spent
+making its pairs rather than updating the critic (reconstruct and imagine run on the same device
+as the update, so overlapping them with it would hide only the device's idle gaps).
+Writes results/value_train_cost.json (+ .md).
 """
 
 from __future__ import annotations
