@@ -13,7 +13,8 @@ of ``--override`` (default: the shipped sim critic's):
 
   host_pairs   value_pairs without reconstruct and imagine (the host's own work)
   reconstruct  one reconstruct call on the batch's frames
-  imagine      one imagine call on the windows the imagined fraction draws
+  imagine      one imagine call on the windows the imagined fraction draws (one per
+               ``value.imagined_pairs_per_clip`` imagined pairs)
   fit_cached   trainer.fit per step on pairs made once beforehand: the update alone
   fit_inline   trainer.fit per step making the pairs inline, as the build does
 
@@ -84,7 +85,7 @@ def main(args: Args) -> None:
                if cfg.value.imagined_pair_fraction > 0 else None)
     rng = lambda s: np.random.default_rng([args.seed, s])  # noqa: E731
     make = lambda s: vt.value_pairs(raws[s], tokenizer, cfg.value, rng(s), reconstruct, imagine)  # noqa: E731
-    n_imagined = min(tc.batch_size, max(1, round(cfg.value.imagined_pair_fraction * tc.batch_size)))
+    n_pairs, n_imagined = vt.imagined_counts(cfg.value, tc.batch_size)
     frames = lambda s: raws[s]["images"][:, 0, cfg.value.view_index]  # noqa: E731
     calls = {
         "host_pairs": lambda s: vt.value_pairs(raws[s], tokenizer, cfg.value, rng(s)),
@@ -93,7 +94,7 @@ def main(args: Args) -> None:
     if imagine is not None:
         calls["imagine"] = lambda s: imagine({k: raws[s][k][:n_imagined] for k in vt.IMAGINE_FIELDS})
     print(f"value_train_cost: {jax.devices()[0].device_kind}, preset {args.preset} ({weights} weights), "
-          f"batch {tc.batch_size} windows of {window} steps, {n_imagined} imagined", flush=True)
+          f"batch {tc.batch_size} windows of {window} steps, {n_pairs} imagined pairs from {n_imagined} clips", flush=True)
     rows = []
     for name, fn in calls.items():
         times = _per_call(fn, args.steps)
@@ -117,7 +118,7 @@ def main(args: Args) -> None:
     ms = {r["variant"]: r["median_ms"] for r in rows}
     summary = {"pair_share": 1.0 - ms["fit_cached"] / ms["fit_inline"],
                "steps_per_s_inline": 1000.0 / ms["fit_inline"], "steps_per_s_cached": 1000.0 / ms["fit_cached"],
-               "batch": tc.batch_size, "imagined_windows": n_imagined, "weights": weights,
+               "batch": tc.batch_size, "imagined_pairs": n_pairs, "imagined_windows": n_imagined, "weights": weights,
                "note": "fit rows: median interval between consecutive batch requests of one fit; others: median call"}
     print(f"pair making is {100 * summary['pair_share']:.0f} % of an inline step "
           f"({summary['steps_per_s_inline']:.2f} -> {summary['steps_per_s_cached']:.2f} steps/s with it hidden)",

@@ -618,6 +618,7 @@ def test_value_train_cost_times_each_part_of_a_critic_step(tmp_path):
     assert all(r["median_ms"] > 0 and r["calls"] == 2 for r in rows.values())
     summary = data["summary"]
     assert summary["weights"] == "random" and summary["imagined_windows"] == max(1, round(0.3 * summary["batch"]))
+    assert summary["imagined_pairs"] == summary["imagined_windows"]  # one pair per clip by default
     assert summary["pair_share"] == pytest.approx(1 - rows["fit_cached"]["median_ms"] / rows["fit_inline"]["median_ms"])
     with pytest.raises(ValueError, match="Args.steps: expected >= 1, got 0"):
         vc.main(vc.Args(preset="tiny", steps=0, results=str(tmp_path)))

@@ -221,6 +221,51 @@ def test_imagined_pairs_take_the_clips_frames_and_the_windows_true_progress():
         dataclasses.replace(CFG, imagined_pair_fraction=2.0)
 
 
+def test_imagined_pairs_per_clip_shares_each_clip_among_rows_labelled_by_its_window():
+    raw = VT.fake_batch(64, 21, seed=6)
+    raw["instruction"] = np.array([f"Pick up the {o} and place it into the bowl." for o in
+                                   np.resize(["mug", "apple", "can", "sponge"], 64)], dtype=object)
+    one = dataclasses.replace(CFG, imagined_pair_fraction=0.25)
+    three = dataclasses.replace(one, imagined_pairs_per_clip=3)
+    assert VT.imagined_counts(one, 64) == (16, 16) and VT.imagined_counts(three, 64) == (16, 6)
+    seen_windows = []
+
+    def imagine(windows):  # clip frame k of the window whose first-step progress is p: uniform 5 + 20 k
+        seen_windows.append(windows["actions"].shape[0])
+        values = (5 + 20 * np.arange(11)).astype(np.uint8)
+        return np.broadcast_to(values[None, :, None, None, None], (windows["actions"].shape[0], 11, S, S, 3)).copy()
+
+    base = VT.value_pairs(raw, TOK, one, np.random.default_rng(1), imagine=imagine)
+    again = VT.value_pairs(raw, TOK, dataclasses.replace(one, imagined_pairs_per_clip=1), np.random.default_rng(1),
+                           imagine=imagine)
+    for k in base:  # c = 1 is the per-window behaviour
+        np.testing.assert_array_equal(base[k], again[k])
+    rng = np.random.default_rng(1)
+    pairs = VT.value_pairs(raw, TOK, three, rng, imagine=imagine)
+    assert seen_windows == [16, 16, 6]
+    # replay the draws: the drawn rows, in runs of 3, take the clip of their run's first window
+    valid = np.asarray(raw["valid"], bool)
+    replay = np.random.default_rng(1)
+    for e in range(64):  # value_pairs' real-pair draws come first
+        n = np.flatnonzero(valid[e]).size
+        if n < 2:
+            continue
+        long = replay.random() < three.long_gap_prob
+        gap = int(replay.integers(1, (n - 1 if long else min(three.max_gap, n - 1)) + 1))
+        replay.integers(0, n - gap)
+    rows = np.sort(replay.choice(64, 16, replace=False))
+    source = rows[(np.arange(16) // 3) * 3]
+    ok = valid[source, :11].all(axis=1)
+    i, j = (pairs[k][rows[ok], 0, 0, 0].astype(int) // 20 for k in ("image_prev", "image_next"))
+    assert ok.any() and ((j - i >= 1) & (j - i <= 10)).all()
+    gain = raw["progress"][source[ok], j] - raw["progress"][source[ok], i]
+    np.testing.assert_allclose(pairs["gain"][rows[ok]], gain)  # labelled by the clip's window, not the row's
+    np.testing.assert_array_equal(pairs["tokens"][rows[ok]], TOK.encode_batch(list(raw["instruction"][source[ok]]))[0])
+    assert (pairs["weight"][rows[ok]] == 1).all()
+    with pytest.raises(ValueError, match="ValueConfig.imagined_pairs_per_clip: expected >= 1, got 0"):
+        dataclasses.replace(CFG, imagined_pairs_per_clip=0)
+
+
 def test_pairwise_ranking_accuracy():
     gains = np.array([0.0, 0.1, 0.2, 0.3])
     groups = np.zeros(4)

@@ -82,9 +82,13 @@ class ValueConfig:
     # clips they stand for (imagined chunks that do nothing score +0.2-0.35 against a true ~0 with
     # a critic trained on real frames only: results/wm_consistency.md, mean_score_by_source)
     imagined_pair_fraction: float = 0.0
+    # pairs each imagined clip gives (to rows of the batch taken over with its window's instruction and
+    # progress): the world model's rollouts are most of a critic step's time
+    # (results/cpu/value_train_cost), so m pairs per clip imagine 1/m as many windows
+    imagined_pairs_per_clip: int = 1
 
     def __post_init__(self):
-        for name in ("image_size", "feature_dim", "hidden", "max_gap"):
+        for name in ("image_size", "feature_dim", "hidden", "max_gap", "imagined_pairs_per_clip"):
             if getattr(self, name) < 1:
                 raise ValueError(f"ValueConfig.{name}: expected >= 1, got {getattr(self, name)}")
         if self.view_index < 0:

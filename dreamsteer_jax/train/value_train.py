@@ -30,7 +30,9 @@ window's own actions, decoded exactly as steering decodes its candidates), an
 ``imagined_pair_fraction`` share of the windows takes its pair (o_hat_i, o_hat_i+gap), gap in
 1..H, from that clip, labelled by the window's true progress at steps i and i + gap. The critic
 then learns to score what the world model draws as the real clip it stands for, which is what
-steering needs of it (method.md step 4 scores imagined frames only).
+steering needs of it (method.md step 4 scores imagined frames only). With
+``imagined_pairs_per_clip`` = c > 1, c of those rows share one window's clip (each its own i, gap),
+taking that window's instruction and progress: 1/c as many rollouts per step.
 
 Evaluation: ``spearman`` (re-exported from ``eval.metrics``), ``pairwise_ranking_accuracy`` and
 ``score_windows`` (trajectory scores of H+1-frame windows against their progress gains).
@@ -139,24 +141,38 @@ def world_model_imagine(vision, vision_params, world_model_params, steer) -> Ima
     return imagine
 
 
-def _imagined_pairs(raw: Mapping[str, np.ndarray], valid: np.ndarray, cfg: ValueConfig, rng: np.random.Generator,
-                    imagine: Imagine) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """The windows whose pair comes from imagination: (rows [m], i [m], j [m], prev, next uint8[m, h, w, 3]).
+def imagined_counts(cfg: ValueConfig, batch: int) -> tuple[int, int]:
+    """(imagined pairs, imagined windows) of a ``batch``-window step: ``round(imagined_pair_fraction
+    * batch)`` pairs (at least one), from ``ceil(pairs / imagined_pairs_per_clip)`` clips."""
+    n = min(batch, max(1, round(cfg.imagined_pair_fraction * batch)))
+    return n, -(-n // cfg.imagined_pairs_per_clip)
 
-    ``round(imagined_pair_fraction * B)`` windows (at least one) are drawn and imagined, a fixed
-    count so that ``imagine`` compiles once; those without H+1 valid steps keep their real pair."""
+
+def _imagined_pairs(raw: Mapping[str, np.ndarray], valid: np.ndarray, cfg: ValueConfig, rng: np.random.Generator,
+                    imagine: Imagine) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """The rows whose pair comes from imagination: (rows [m], source windows [m], i [m], j [m],
+    prev, next uint8[m, h, w, 3]).
+
+    ``round(imagined_pair_fraction * B)`` rows (at least one) are drawn, a fixed count so that
+    ``imagine`` compiles once. With ``imagined_pairs_per_clip`` = c, each run of c consecutive drawn
+    rows shares the clip of its first row's window (its source), so ``ceil(rows / c)`` windows are
+    imagined; with c = 1 every row is its own source. Rows whose source lacks H+1 valid steps keep
+    their real pair."""
     b = valid.shape[0]
-    n = min(b, max(1, round(cfg.imagined_pair_fraction * b)))
+    n, _ = imagined_counts(cfg, b)
     rows = np.sort(rng.choice(b, n, replace=False))
-    clips = np.asarray(imagine({k: np.asarray(raw[k])[rows] for k in IMAGINE_FIELDS}))
+    clip_of = np.arange(n) // cfg.imagined_pairs_per_clip  # which imagined clip each drawn row takes
+    sources = rows[:: cfg.imagined_pairs_per_clip]
+    clips = np.asarray(imagine({k: np.asarray(raw[k])[sources] for k in IMAGINE_FIELDS}))
     h = clips.shape[1] - 1
-    if clips.ndim != 5 or clips.shape[0] != n or h < 1 or clips.dtype != np.uint8:
-        raise ValueError(f"imagine: expected uint8 clips [{n}, H+1 >= 2, h, w, 3], got {clips.dtype} {clips.shape}")
+    if clips.ndim != 5 or clips.shape[0] != sources.size or h < 1 or clips.dtype != np.uint8:
+        raise ValueError(f"imagine: expected uint8 clips [{sources.size}, H+1 >= 2, h, w, 3], got {clips.dtype} "
+                         f"{clips.shape}")
     gap = rng.integers(1, h + 1, n)
     i = rng.integers(0, h - gap + 1)
-    ok = valid[rows, : h + 1].all(axis=1)
-    k = np.arange(n)
-    return rows[ok], i[ok], (i + gap)[ok], clips[k, i][ok], clips[k, i + gap][ok]
+    source = sources[clip_of]
+    ok = valid[source, : h + 1].all(axis=1)
+    return (rows[ok], source[ok], i[ok], (i + gap)[ok], clips[clip_of, i][ok], clips[clip_of, i + gap][ok])
 
 
 def value_pairs(
@@ -201,11 +217,12 @@ def value_pairs(
     if use_reconstruct:
         prev = np.where(both[:, None, None, None], _apply_reconstruct(reconstruct, prev), prev)
         nxt = np.where((both | next_only)[:, None, None, None], _apply_reconstruct(reconstruct, nxt), nxt)
+    source = rows.copy()  # the window whose instruction and progress label each row's pair
     if imagine is not None and cfg.imagined_pair_fraction > 0:  # drawn only when on, as above
-        r, i_imag, j_imag, prev_imag, next_imag = _imagined_pairs(raw, valid, cfg, rng, imagine)
-        i_idx[r], j_idx[r], prev[r], nxt[r] = i_imag, j_imag, prev_imag, next_imag
-    gain = progress[rows, j_idx] - progress[rows, i_idx]
-    instructions = list(raw["instruction"])
+        r, source[r], i_imag, j_imag, prev_imag, next_imag = _imagined_pairs(raw, valid, cfg, rng, imagine)
+        i_idx[r], j_idx[r], prev[r], nxt[r], weight[r] = i_imag, j_imag, prev_imag, next_imag, 1.0
+    gain = progress[source, j_idx] - progress[source, i_idx]
+    instructions = [raw["instruction"][e] for e in source]
     if cfg.mismatch_pair_fraction > 0:  # drawn only when on: other configs keep their pairs
         instructions, mismatched = _mismatch_instructions(instructions, (rng.random(b) < cfg.mismatch_pair_fraction)
                                                           & (weight > 0), rng)
