@@ -74,9 +74,6 @@ def test_one_steered_episode_end_to_end(setup):
         run_episodes(env, system, params, steer_cfg, cfg.execute_steps, tok, full, 1, num_samples=3)
 
 
-
-
-
 # The oracle program is another compile of minutes on 2 CPU cores (true rollouts of every candidate)
 @pytest.mark.parametrize("scorer", ["none", pytest.param("oracle", marks=pytest.mark.slow)])
 def test_each_table_method_reads_only_the_components_steering_tables_says(setup, tmp_path, scorer):

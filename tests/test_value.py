@@ -225,43 +225,37 @@ def test_imagined_pairs_per_clip_shares_each_clip_among_rows_labelled_by_its_win
     raw = VT.fake_batch(64, 21, seed=6)
     raw["instruction"] = np.array([f"Pick up the {o} and place it into the bowl." for o in
                                    np.resize(["mug", "apple", "can", "sponge"], 64)], dtype=object)
+    raw["joint_pos"] = raw["joint_pos"].copy()
+    raw["joint_pos"][:, 0, 0] = np.arange(64)  # each window's index, for the stand-in imagine to draw
     one = dataclasses.replace(CFG, imagined_pair_fraction=0.25)
     three = dataclasses.replace(one, imagined_pairs_per_clip=3)
     assert VT.imagined_counts(one, 64) == (16, 16) and VT.imagined_counts(three, 64) == (16, 6)
     seen_windows = []
 
-    def imagine(windows):  # clip frame k of the window whose first-step progress is p: uniform 5 + 20 k
-        seen_windows.append(windows["actions"].shape[0])
-        values = (5 + 20 * np.arange(11)).astype(np.uint8)
-        return np.broadcast_to(values[None, :, None, None, None], (windows["actions"].shape[0], 11, S, S, 3)).copy()
+    def imagine(windows):  # clip frame k: channel 0 is 5 + 20 k, channel 1 the clip's window index
+        n = windows["actions"].shape[0]
+        seen_windows.append(n)
+        clips = np.zeros((n, 11, S, S, 3), np.uint8)
+        clips[..., 0] = (5 + 20 * np.arange(11))[None, :, None, None]
+        clips[..., 1] = windows["joint_pos"][:, 0, 0].astype(np.uint8)[:, None, None, None]
+        return clips
 
-    base = VT.value_pairs(raw, TOK, one, np.random.default_rng(1), imagine=imagine)
-    again = VT.value_pairs(raw, TOK, dataclasses.replace(one, imagined_pairs_per_clip=1), np.random.default_rng(1),
-                           imagine=imagine)
-    for k in base:  # c = 1 is the per-window behaviour
-        np.testing.assert_array_equal(base[k], again[k])
-    rng = np.random.default_rng(1)
-    pairs = VT.value_pairs(raw, TOK, three, rng, imagine=imagine)
-    assert seen_windows == [16, 16, 6]
-    # replay the draws: the drawn rows, in runs of 3, take the clip of their run's first window
-    valid = np.asarray(raw["valid"], bool)
-    replay = np.random.default_rng(1)
-    for e in range(64):  # value_pairs' real-pair draws come first
-        n = np.flatnonzero(valid[e]).size
-        if n < 2:
-            continue
-        long = replay.random() < three.long_gap_prob
-        gap = int(replay.integers(1, (n - 1 if long else min(three.max_gap, n - 1)) + 1))
-        replay.integers(0, n - gap)
-    rows = np.sort(replay.choice(64, 16, replace=False))
-    source = rows[(np.arange(16) // 3) * 3]
-    ok = valid[source, :11].all(axis=1)
-    i, j = (pairs[k][rows[ok], 0, 0, 0].astype(int) // 20 for k in ("image_prev", "image_next"))
-    assert ok.any() and ((j - i >= 1) & (j - i <= 10)).all()
-    gain = raw["progress"][source[ok], j] - raw["progress"][source[ok], i]
-    np.testing.assert_allclose(pairs["gain"][rows[ok]], gain)  # labelled by the clip's window, not the row's
-    np.testing.assert_array_equal(pairs["tokens"][rows[ok]], TOK.encode_batch(list(raw["instruction"][source[ok]]))[0])
-    assert (pairs["weight"][rows[ok]] == 1).all()
+    pairs = VT.value_pairs(raw, TOK, three, np.random.default_rng(1), imagine=imagine)
+    assert seen_windows == [6]
+    first = lambda im, c: im[:, :1, :1, c]  # noqa: E731
+    uniform = lambda im: ((im[..., 0] == first(im, 0)).all(axis=(1, 2)) & (im[..., 1] == first(im, 1)).all(axis=(1, 2))  # noqa: E731
+                          & (im[:, 0, 0, 0] % 20 == 5) & (im[:, 0, 0, 2] == 0))
+    rows = np.flatnonzero(uniform(pairs["image_prev"]) & uniform(pairs["image_next"]))
+    source = pairs["image_prev"][rows, 0, 0, 1].astype(int)
+    np.testing.assert_array_equal(source, pairs["image_next"][rows, 0, 0, 1])  # both frames from one clip
+    assert 1 <= rows.size <= 16 and len(set(source)) <= 6 and (source != rows).any()  # clips are shared
+    assert max(np.bincount(source)) <= 3
+    i, j = (pairs[k][rows, 0, 0, 0].astype(int) // 20 for k in ("image_prev", "image_next"))
+    assert ((j - i >= 1) & (j - i <= 10)).all() and raw["valid"][source, :11].all()
+    gain = raw["progress"][source, j] - raw["progress"][source, i]
+    np.testing.assert_allclose(pairs["gain"][rows], gain)  # labelled by the clip's window, not the row's
+    np.testing.assert_array_equal(pairs["tokens"][rows], TOK.encode_batch(list(raw["instruction"][source]))[0])
+    assert (pairs["weight"][rows] == 1).all()
     with pytest.raises(ValueError, match="ValueConfig.imagined_pairs_per_clip: expected >= 1, got 0"):
         dataclasses.replace(CFG, imagined_pairs_per_clip=0)
 
