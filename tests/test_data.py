@@ -157,6 +157,23 @@ def test_generated_sim_data_records_the_target_grasp_point(tmp_path):
     # jitted: eager MJX dispatches op by op (tens of seconds on CPU); test_env compiles the same reset
     reset = jax.jit(env.reset)(jax.random.split(jax.random.key(3), 2)[0])  # the episode's key, as generate splits it
     np.testing.assert_allclose(first, np.asarray(jax.jit(env.privileged)(reset).grasp_point), atol=1e-5)
+    # the other objects on the episode's table, named with its receptacle
+    others = [int(o) for o in np.asarray(reset.slot_object) if o >= 0 and o != int(reset.target_object)]
+    assert loader.episode(0)["distractor_instructions"] == tuple(
+        env.task.instruction(o, int(reset.receptacle)) for o in others)
+    assert loader.batch(0)["distractor_instructions"].shape == (1,)
+
+
+def test_distractor_instructions_name_the_other_objects_on_the_table_once():
+    from types import SimpleNamespace
+
+    from dreamsteer_jax.data.generate import distractor_instructions
+
+    names = ["red cube", "red cube", "mug", "apple"]  # objects 0 and 1: two instances of one name
+    task = SimpleNamespace(objects=[SimpleNamespace(display_name=n) for n in names],
+                           instruction=lambda o, r: f"{names[o]} -> {r}")
+    assert distractor_instructions(task, 0, 5, np.array([2, -1, 1, 0, 3, 2])) == ["mug -> 5", "apple -> 5"]
+    assert distractor_instructions(task, 2, 1, np.array([-1, 2, -1])) == []
 
 
 def test_label_only_scenes_are_reset_renders_with_their_grasp_points():

@@ -175,6 +175,33 @@ def test_mismatch_pairs_keep_their_frames_and_name_another_object_at_label_zero(
         dataclasses.replace(CFG, mismatch_pair_fraction=1.5)
 
 
+def test_in_scene_mismatch_pairs_name_another_object_of_the_same_table():
+    raw = VT.fake_batch(64, 12, seed=6)
+    raw["distractor_instructions"][::4] = [()] * 16  # windows whose table held nothing else
+    cfg = dataclasses.replace(CFG, mismatch_pair_fraction=0.5)
+    batch_only = VT.value_pairs(raw, TOK, cfg, np.random.default_rng(1))
+    pairs = VT.value_pairs(raw, TOK, dataclasses.replace(cfg, mismatch_in_scene_prob=1.0), np.random.default_rng(1))
+    for k in ("image_prev", "image_next", "weight"):  # the in-scene draws come last: same frames
+        np.testing.assert_array_equal(pairs[k], batch_only[k])
+    own = TOK.encode_batch(list(raw["instruction"]))[0]
+    in_scene = np.stack([TOK.encode(d[0])[0] if d else np.full(own.shape[1], -1) for d in raw["distractor_instructions"]])
+    took_in_scene = (pairs["tokens"] == in_scene).all(axis=1)
+    has = np.array([len(d) > 0 for d in raw["distractor_instructions"]])
+    mismatched = (batch_only["tokens"] != own).any(axis=1)  # the rows chosen for a mismatch (all found one)
+    # every chosen row with a distractor on its table names that distractor, the others keep the batch's swap
+    np.testing.assert_array_equal(took_in_scene, mismatched & has)
+    np.testing.assert_array_equal(pairs["tokens"][~took_in_scene], batch_only["tokens"][~took_in_scene])
+    assert took_in_scene.sum() >= 10 and (mismatched & ~has).any()
+    assert (pairs["label"][took_in_scene] == 0).all() and (pairs["gain"][took_in_scene] == 0).all()
+    np.testing.assert_array_equal(pairs["label"], batch_only["label"])
+    # batches without the field (data recorded before it) keep the batch's swap
+    del raw["distractor_instructions"]
+    np.testing.assert_array_equal(VT.value_pairs(raw, TOK, dataclasses.replace(cfg, mismatch_in_scene_prob=1.0),
+                                                 np.random.default_rng(1))["tokens"], batch_only["tokens"])
+    with pytest.raises(ValueError, match="ValueConfig.mismatch_in_scene_prob"):
+        dataclasses.replace(CFG, mismatch_in_scene_prob=2.0)
+
+
 def _indexed_clips(horizon: int):
     """A stand-in ``imagine`` whose clip frame k is uniformly 5 + 20 k (so a pair names its frames)."""
     seen = []

@@ -67,10 +67,26 @@ def make_recorder(env: Env, kinds: Sequence[str], noise_scale: float = 1.0, step
         rec["episode_success"] = final.success | rec["success"].any()
         rec["target_object"] = state.target_object
         rec["receptacle"] = state.receptacle
+        rec["slot_object"] = state.slot_object
         rec["object_id"] = env.catalogue_id(state).astype(jnp.int32)
         return rec
 
     return record
+
+
+def distractor_instructions(task, target: int, receptacle: int, slot_object: np.ndarray) -> list[str]:
+    """The instruction naming each other object on the table (``slot_object`` int[S], -1 parked),
+    with the episode's receptacle; objects whose name is the target's are left out (their
+    instruction is the target's own). The critic's mismatched pairs take these as hard negatives:
+    the same clip under the name of an object that is there but is not the one moving."""
+    own = task.objects[target].display_name
+    out: list[str] = []
+    for o in np.asarray(slot_object).tolist():
+        if o >= 0 and o != target and task.objects[o].display_name != own:
+            text = task.instruction(o, receptacle)
+            if text not in out:
+                out.append(text)
+    return out
 
 
 def _act(env, policy, noise, state, rng):
@@ -113,8 +129,9 @@ def generate_dataset(kind: str | Sequence[str], task: str, episodes: int, out: s
         arrays["object_id"] = rec["object_id"]
         arrays["episode_success"] = rec["episode_success"].astype(bool)
         meta = [{"instruction": env.task.instruction(int(o), int(r)), "task": task, "kind": kinds[k],
-                 "object": env.object_names[int(o)]}
-                for o, r, k in zip(rec["target_object"], rec["receptacle"], kind_of[idx[:n]])]
+                 "object": env.object_names[int(o)],
+                 "distractor_instructions": distractor_instructions(env.task, int(o), int(r), slots)}
+                for o, r, k, slots in zip(rec["target_object"], rec["receptacle"], kind_of[idx[:n]], rec["slot_object"])]
         writer.add(arrays, meta)
     manifest = read_manifest(out)
     manifest["wall_s"] = time.time() - t0

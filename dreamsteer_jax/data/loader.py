@@ -90,12 +90,14 @@ class WindowLoader:
         out = {k: np.asarray(arrays[k][e, :length]) for k in self.fields}
         out.update({k: np.asarray(arrays[k][e]) for k in EPISODE_FIELDS})
         out["instruction"] = self.meta[i]["instruction"]
+        out["distractor_instructions"] = tuple(self.meta[i].get("distractor_instructions", ()))
         return out
 
     def batch(self, step: int) -> dict[str, np.ndarray]:
         rng = np.random.default_rng([self.seed, step])
         picks = rng.integers(0, len(self._index), size=self.batch_size)
         out: dict[str, list] = {k: [] for k in (*self.fields, *EPISODE_FIELDS, "instruction")}
+        texts: list[tuple[str, ...]] = []  # per window: its episode's distractor_instructions (may be empty)
         for i in picks:
             shard, e, length = self._index[i]
             start = int(rng.integers(0, max(length - self.window, 0) + 1))
@@ -107,8 +109,11 @@ class WindowLoader:
             for k in EPISODE_FIELDS:
                 out[k].append(np.asarray(arrays[k][e]))
             out["instruction"].append(self.meta[i]["instruction"])
+            texts.append(tuple(self.meta[i].get("distractor_instructions", ())))
             if "valid" in self.fields:
                 out["valid"][-1] = out["valid"][-1] & (steps < length)
         batch = {k: np.stack(v) for k, v in out.items() if k != "instruction"}
         batch["instruction"] = np.asarray(out["instruction"], dtype=object)
+        batch["distractor_instructions"] = np.empty(self.batch_size, dtype=object)
+        batch["distractor_instructions"][:] = texts  # element-wise: a tuple per window, never a 2-D array
         return batch

@@ -76,6 +76,11 @@ class ValueConfig:
     # critic trained without them steers toward distractors: results/instruction_following.md,
     # oracle_world contact 11 % vs the unsteered policy's 18 %)
     mismatch_pair_fraction: float = 0.0
+    # share of those mismatched pairs that take, where the window's episode has one, the instruction
+    # naming ANOTHER OBJECT ON THE SAME TABLE (``distractor_instructions`` of the data): a batch's other
+    # windows mostly name objects absent from the clip, so their pairs teach "is the named object in
+    # view" but not "is the named object the one moving", which Table 3's four-object scenes ask
+    mismatch_in_scene_prob: float = 0.0
     # share of the windows (with an ``imagine`` function: train.value_train.world_model_imagine)
     # whose pair is taken from the world model's decoded imagination of the window's own actions,
     # labelled by the window's TRUE progress: the critic then scores imagined clips as the true
@@ -96,7 +101,7 @@ class ValueConfig:
         if not self.label_scale > 0:
             raise ValueError(f"ValueConfig.label_scale: expected > 0, got {self.label_scale}")
         for name in ("long_gap_prob", "recon_fraction", "decoding_pair_fraction", "mismatch_pair_fraction",
-                     "imagined_pair_fraction"):
+                     "mismatch_in_scene_prob", "imagined_pair_fraction"):
             if not 0.0 <= getattr(self, name) <= 1.0:
                 raise ValueError(f"ValueConfig.{name}: expected in [0, 1], got {getattr(self, name)}")
         if len(self.enc_channels) != len(self.enc_strides):

@@ -49,7 +49,8 @@ def fake_batch(
 
     Each episode names a coloured cube ("Pick up the red cube and place it into the bowl.");
     the cube slides from a random start to a fixed goal while progress rises linearly 0 -> 1.
-    View 0 draws the named cube, a second (distractor) cube of another colour and the goal;
+    View 0 draws the named cube, a second (distractor) cube of another colour (named in
+    ``distractor_instructions``) and the goal;
     further views draw the same scene mirrored. Joint positions move along a per-episode
     direction in proportion to progress; the gripper closes once progress passes 0.5. With
     probability ``distractor_prob`` an episode moves the distractor instead and its progress
@@ -63,7 +64,7 @@ def fake_batch(
     rng = np.random.default_rng([seed, batch_size, window])
     s, colors = image_size, list(_COLORS)
     out: dict[str, list] = {k: [] for k in ("images", "joint_pos", "joint_targets", "ee_pos", "progress", "valid")}
-    instructions, object_ids = [], []
+    instructions, distractors, object_ids = [], [], []
     t_ep = np.arange(episode_len + 1) / (episode_len - 1)  # one extra step for targets
     for _ in range(batch_size):
         named, other = rng.choice(len(colors), size=2, replace=False)
@@ -89,6 +90,7 @@ def fake_batch(
         out["progress"].append(progress[t])
         out["valid"].append(valid)
         instructions.append(text_lib.format_instruction(f"{colors[named]} cube", "bowl"))
+        distractors.append((text_lib.format_instruction(f"{colors[other]} cube", "bowl"),))
         object_ids.append(named)
     b = {k: np.stack(v) for k, v in out.items()}
     b["images"][:, :, ~present] = 0
@@ -106,6 +108,8 @@ def fake_batch(
         instruction=np.asarray(instructions, dtype=object),
         object_id=np.asarray(object_ids, np.int32),
     )
+    b["distractor_instructions"] = np.empty(batch_size, dtype=object)
+    b["distractor_instructions"][:] = distractors
     return b
 
 

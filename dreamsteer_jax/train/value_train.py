@@ -19,7 +19,10 @@ that decoding itself does not read as progress.
 
 Mismatched instructions: a ``mismatch_pair_fraction`` share of the pairs keeps its frames but takes
 the instruction of another window of the batch that names a different object, label 0, so that
-the critic reads the instruction (which object) and not only the motion.
+the critic reads the instruction (which object) and not only the motion. With probability
+``mismatch_in_scene_prob`` a mismatched pair whose episode had other objects on the table
+(``distractor_instructions``) takes one of theirs instead: the hard negative of an object that is
+in view but is not the one moving.
 
 ``tokenizer_reconstruct(vision, vision_params, V)`` builds that function from the frozen visual
 tokenizer (``models.vision.VisualTokenizer`` protocol).
@@ -224,8 +227,12 @@ def value_pairs(
     gain = progress[source, j_idx] - progress[source, i_idx]
     instructions = [raw["instruction"][e] for e in source]
     if cfg.mismatch_pair_fraction > 0:  # drawn only when on: other configs keep their pairs
-        instructions, mismatched = _mismatch_instructions(instructions, (rng.random(b) < cfg.mismatch_pair_fraction)
-                                                          & (weight > 0), rng)
+        chosen = (rng.random(b) < cfg.mismatch_pair_fraction) & (weight > 0)
+        instructions, mismatched = _mismatch_instructions(instructions, chosen, rng)
+        if cfg.mismatch_in_scene_prob > 0:  # drawn only when on, as above
+            instructions, in_scene = _in_scene_instructions(
+                instructions, _distractors_of(raw, source), chosen & (rng.random(b) < cfg.mismatch_in_scene_prob), rng)
+            mismatched = mismatched | in_scene
         gain = np.where(mismatched, 0.0, gain)
     return dict(
         image_prev=prev,
@@ -248,6 +255,23 @@ def _mismatch_instructions(instructions: list[str], chosen: np.ndarray, rng: np.
         others = np.flatnonzero(objects != objects[e])
         if others.size:
             out[e], swapped[e] = instructions[int(rng.choice(others))], True
+    return out, swapped
+
+
+def _distractors_of(raw: Mapping[str, np.ndarray], source: np.ndarray) -> list[tuple[str, ...]]:
+    """Per row: the ``distractor_instructions`` of its source window (empty where the batch has none)."""
+    texts = raw.get("distractor_instructions")
+    return [() if texts is None else tuple(texts[e]) for e in source]
+
+
+def _in_scene_instructions(instructions: list[str], distractors: list[tuple[str, ...]], chosen: np.ndarray,
+                           rng: np.random.Generator) -> tuple[list[str], np.ndarray]:
+    """Each chosen row with other objects on its table takes the instruction of one of them
+    (uniformly); the rest keep ``instructions``. Returns (instructions, bool[B] which took one)."""
+    out, swapped = list(instructions), np.zeros(len(instructions), bool)
+    for e in np.flatnonzero(chosen):
+        if distractors[e]:
+            out[e], swapped[e] = distractors[e][int(rng.integers(len(distractors[e])))], True
     return out, swapped
 
 
