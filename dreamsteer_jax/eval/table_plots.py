@@ -41,8 +41,8 @@ def _bars(ax, name: str, rows: list[dict], paper: dict) -> None:
             y, (a, b) = _rate_and_interval(name, by_key[m, o])
             xs.append(j - 0.4 + (i + 0.5) * width)
             ys.append(y)
-            lo.append(y - a)
-            hi.append(b - y)
+            lo.append(max(y - a, 0.0))  # a rate of exactly 0 or 1 may sit a rounding error outside its interval
+            hi.append(max(b - y, 0.0))
         ax.bar(xs, ys, width, yerr=[lo, hi], capsize=2, label=m)
         if m in paper:  # the paper's pooled number for this method
             x = len(objects) - 1 - 0.4 + (i + 0.5) * width
