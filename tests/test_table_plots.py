@@ -27,3 +27,13 @@ def test_each_table_draws_a_png(tmp_path, name):
 def test_an_unknown_table_is_refused_by_name():
     with pytest.raises(ValueError, match=r"name expected one of .*got 'ood'"):
         table_plots.plot_table("ood", [], {}, "x.png")
+
+
+def test_a_rate_a_rounding_error_outside_its_interval_still_draws(tmp_path):
+    pytest.importorskip("matplotlib")
+    # Wilson's upper bound for 200 of 200 came out as 0.9999999999999999 (session 39's Table 3 oracle_all)
+    rows = [_row("oracle_all", o, 1.0, contact_rate=1.0, contact_ci95=[0.981, 0.9999999999999999])
+            for o in ("sponge", "average")]
+    path = tmp_path / "if.png"
+    table_plots.plot_table("instruction_following", rows, {}, path)
+    assert path.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
