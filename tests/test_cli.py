@@ -29,14 +29,19 @@ def test_train_commands_leave_a_bundle_that_loads_with_its_overrides(tmp_path):
 
     data, out = str(tmp_path / "data"), str(tmp_path / "bundle")
     main(["generate", "--kind", "noisy_expert", "--episodes", "2", "--batch", "2", "--steps", "8", "--out", data])
-    for model in ("tokenizer", "world-model", "value"):
+    for model in ("tokenizer", "world-model"):
         main(["train", model, "--data", data, "--out", out, "--steps", "2"])
+    value_override = ("value.target_loss_weight=0.5",)  # the critic's localisation head, on the data's target_pos
+    main(["train", "value", "--data", data, "--out", out, "--steps", "2", "--override", *value_override])
     overrides = ("policy.target_loss_weight=0.5", "train.policy_scenes=4", "train.policy_scene_batch=2")
     main(["train", "policy", "--data", data, "--out", out, "--steps", "2", "--override", *overrides])
     cfg, system, _ = load_bundle(out, "tiny")
-    assert cfg.overrides == overrides and cfg.policy.target_loss_weight == 0.5
+    assert cfg.overrides == value_override + overrides and cfg.policy.target_loss_weight == 0.5
+    assert cfg.value.target_loss_weight == 0.5  # the head's parameters loaded with it
     metrics = (tmp_path / "bundle" / "runs" / "policy" / "metrics.jsonl").read_text()
     assert "scene_target_mse" in metrics  # the label-only scenes were rendered and trained on
+    assert "target_mse" in (tmp_path / "bundle" / "runs" / "value" / "metrics.jsonl").read_text()
     compact_bundle(out, "tiny")  # bfloat16 parameters, as shipped; a component retrained into it is cast too
-    main(["train", "value", "--data", data, "--out", out, "--steps", "3"])  # resumes its run at step 2
+    # resumes its run at step 2
+    main(["train", "value", "--data", data, "--out", out, "--steps", "3", "--override", *value_override])
     assert load_bundle(out, "tiny")[0].policy.target_loss_weight == 0.5

@@ -202,6 +202,49 @@ def test_in_scene_mismatch_pairs_name_another_object_of_the_same_table():
         dataclasses.replace(CFG, mismatch_in_scene_prob=2.0)
 
 
+def test_target_pairs_carry_the_named_objects_grasp_point_where_it_is_named():
+    raw = VT.fake_batch(64, 12, seed=6)
+    cfg = dataclasses.replace(CFG, mismatch_pair_fraction=0.5, target_loss_weight=1.0)
+    pairs = VT.value_pairs(raw, TOK, cfg, np.random.default_rng(1))
+    plain = VT.value_pairs(raw, TOK, dataclasses.replace(cfg, target_loss_weight=0.0), np.random.default_rng(1))
+    assert "target_pos" not in plain
+    for k in plain:  # the labels draw nothing: the same pairs as without them
+        np.testing.assert_array_equal(pairs[k], plain[k])
+    own = (pairs["tokens"] == TOK.encode_batch(list(raw["instruction"]))[0]).all(axis=1)
+    np.testing.assert_array_equal(pairs["target_weight"], plain["weight"] * own)  # mismatched rows: no label
+    assert 0 < pairs["target_weight"].sum() < plain["weight"].sum()
+    # the label is the grasp point at the pair's FIRST frame: find that frame in the window
+    frames = raw["images"][:, :, CFG.view_index]
+    for r in np.flatnonzero(pairs["target_weight"] > 0)[:8]:
+        t = [i for i in range(frames.shape[1]) if (frames[r, i] == pairs["image_prev"][r]).all()]
+        assert any(np.allclose(raw["target_pos"][r, i], pairs["target_pos"][r]) for i in t), r
+    del raw["target_pos"]
+    with pytest.raises(KeyError, match="target_loss_weight > 0 needs 'target_pos'"):
+        VT.value_pairs(raw, TOK, cfg, np.random.default_rng(1))
+    with pytest.raises(ValueError, match="ValueConfig.target_loss_weight"):
+        dataclasses.replace(CFG, target_loss_weight=-1.0)
+
+
+def test_target_loss_adds_the_weighted_grasp_point_error_and_reaches_the_head():
+    cfg = dataclasses.replace(CFG, target_loss_weight=0.5)
+    model = V.ValueModel(cfg, rngs=nnx.Rngs(0))
+    pairs = VT.value_pairs(VT.fake_batch(16, 12, seed=2), TOK, cfg, np.random.default_rng(0))
+    batch = {k: jnp.asarray(v) for k, v in pairs.items()}
+    loss, metrics = VT.value_loss(model, batch, jax.random.key(0))
+    np.testing.assert_allclose(float(loss), float(metrics["value_mse"]) + 0.5 * float(metrics["target_mse"]), rtol=1e-5)
+    grads = nnx.grad(lambda m: VT.value_loss(m, batch, jax.random.key(0))[0])(model)
+    assert float(jnp.abs(grads.target_head.fc1.kernel[...]).sum()) > 0  # the head and, through it, the features
+    no_head = V.ValueModel(CFG, rngs=nnx.Rngs(0))
+    assert no_head.target_head is None
+    with pytest.raises(ValueError, match="no target head"):
+        no_head.progress_and_target_mse(pairs["image_prev"][0], pairs["image_next"][0], pairs["tokens"][0],
+                                        pairs["target_pos"][0])
+    # the progress it returns is progress(), bit for bit
+    p, _ = model.progress_and_target_mse(pairs["image_prev"][0], pairs["image_next"][0], pairs["tokens"][0],
+                                         pairs["target_pos"][0])
+    assert float(p) == float(model.progress(pairs["image_prev"][0], pairs["image_next"][0], pairs["tokens"][0]))
+
+
 def _indexed_clips(horizon: int):
     """A stand-in ``imagine`` whose clip frame k is uniformly 5 + 20 k (so a pair names its frames)."""
     seen = []

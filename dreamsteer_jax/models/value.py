@@ -16,6 +16,10 @@ bit for bit, progress(a, b) == -progress(b, a) and progress(a, a) == 0 (u == 0).
 instruction enters twice: FiLM on the visual features (which object and receptacle to look
 at) and the gates (how a feature change counts as progress for this task).
 
+Training only, with ``target_loss_weight > 0``: a head MLP(f(o)) regresses the named object's grasp
+point (``progress_and_target_mse``), so the instruction-conditioned features must find the object
+the instruction names; deployment never reads it.
+
 ``trajectory_score(frames[H+1], tokens) = sum_{j=1..H} progress(frames[j-1], frames[j])``
 encodes every frame once (vmap) and the instruction once; ``frames[0]`` is the real current
 observation, the rest imagined (decoded) frames. Scores only need to rank the candidates of one
@@ -32,6 +36,7 @@ images, tokens)`` take the module state as ``params`` and are pure and jittable.
 from __future__ import annotations
 
 import dataclasses
+import math
 
 import chex
 import jax
@@ -42,6 +47,7 @@ from jaxtyping import Array, Float, Int, PRNGKeyArray, UInt8
 from dreamsteer_jax.models import FunctionalModel
 from dreamsteer_jax.models import text as text_lib
 from dreamsteer_jax.models.encoders import MLP, ConvEncoder, check_image
+from dreamsteer_jax.models.policy import TARGET_CENTER, TARGET_SCALE
 
 
 @dataclasses.dataclass(frozen=True)
@@ -91,6 +97,11 @@ class ValueConfig:
     # progress): the world model's rollouts are most of a critic step's time
     # (results/cpu/value_train_cost), so m pairs per clip imagine 1/m as many windows
     imagined_pairs_per_clip: int = 1
+    # auxiliary localisation (training only; 0 = no head): a head on the instruction-conditioned features
+    # of a pair's first frame regresses the NAMED object's grasp point (the data's ``target_pos``), so the
+    # features must find the object the instruction names; the critic's progress alone barely reads
+    # the name (results/cpu/instruction_contrast: accuracy at chance among Table 3's four objects)
+    target_loss_weight: float = 0.0
 
     def __post_init__(self):
         for name in ("image_size", "feature_dim", "hidden", "max_gap", "imagined_pairs_per_clip"):
@@ -98,6 +109,8 @@ class ValueConfig:
                 raise ValueError(f"ValueConfig.{name}: expected >= 1, got {getattr(self, name)}")
         if self.view_index < 0:
             raise ValueError(f"ValueConfig.view_index: expected >= 0, got {self.view_index}")
+        if not (math.isfinite(self.target_loss_weight) and self.target_loss_weight >= 0):
+            raise ValueError(f"ValueConfig.target_loss_weight: expected a finite value >= 0, got {self.target_loss_weight}")
         if not self.label_scale > 0:
             raise ValueError(f"ValueConfig.label_scale: expected > 0, got {self.label_scale}")
         for name in ("long_gap_prob", "recon_fraction", "decoding_pair_fraction", "mismatch_pair_fraction",
@@ -153,6 +166,7 @@ class ValueModel(nnx.Module):
         self.w1 = nnx.Linear(f, h, use_bias=False, rngs=rngs)
         self.w2 = nnx.Linear(h, h, use_bias=False, rngs=rngs)
         self.w3 = nnx.Linear(h, 1, use_bias=False, rngs=rngs)
+        self.target_head = MLP(f, h, 3, rngs=rngs) if cfg.target_loss_weight > 0 else None
 
     def embed_text(self, tokens: Int[Array, "L"]) -> Float[Array, "Dt"]:
         text_lib.check_tokens(tokens, self.cfg.text)
@@ -172,11 +186,30 @@ class ValueModel(nnx.Module):
         self, image_prev: UInt8[Array, "h w 3"], image_next: UInt8[Array, "h w 3"], tokens: Int[Array, "L"]
     ) -> Float[Array, ""]:
         """Progress from ``image_prev`` to ``image_next`` under the instruction, in [-1, 1]."""
+        return self._pair(image_prev, image_next, tokens)[0]
+
+    def progress_and_target_mse(
+        self, image_prev: UInt8[Array, "h w 3"], image_next: UInt8[Array, "h w 3"], tokens: Int[Array, "L"],
+        target_pos: Float[Array, "3"],
+    ) -> tuple[Float[Array, ""], Float[Array, ""]]:
+        """``progress`` and the auxiliary head's MSE of the named object's grasp point ``target_pos``
+        (m, world; normalised as the policy's head: ``models.policy.TARGET_CENTER/SCALE``) regressed from
+        ``image_prev``'s features, from one encoding; needs ``cfg.target_loss_weight > 0``."""
+        if self.target_head is None:
+            raise ValueError("progress_and_target_mse: the critic has no target head; set value.target_loss_weight > 0")
+        chex.assert_shape(target_pos, (3,))
+        progress, fa = self._pair(image_prev, image_next, tokens)
+        label = (target_pos.astype(jnp.float32) - jnp.asarray(TARGET_CENTER)) / TARGET_SCALE
+        return progress, jnp.mean(jnp.square(self.target_head(fa) - label))
+
+    def _pair(self, image_prev, image_next, tokens) -> tuple[Float[Array, ""], Float[Array, "Df"]]:
+        """(progress, the first frame's features)."""
         s = self.cfg.image_size
         check_image(image_prev, s, "image_prev")
         check_image(image_next, s, "image_next")
         e = self.embed_text(tokens)
-        return _odd_tanh(self.pair_logit(self.features(image_prev, e), self.features(image_next, e), e))
+        fa = self.features(image_prev, e)
+        return _odd_tanh(self.pair_logit(fa, self.features(image_next, e), e)), fa
 
     def trajectory_score(self, frames: UInt8[Array, "H+1 h w 3"], tokens: Int[Array, "L"]) -> Float[Array, ""]:
         """Sum of consecutive-pair progress over ``frames`` (frames[0] = the real observation)."""

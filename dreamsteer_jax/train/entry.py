@@ -135,7 +135,8 @@ def train_component(component: str, preset: str, data: Sequence[str], out: str, 
             reconstruct = tokenizer_reconstruct(vision_lib.ConvTokenizer(cfg.vision), vision_params,
                                                 cfg.vision.num_views, cfg.value.view_index)
             window = max(2 * cfg.value.max_gap, cfg.steer.horizon) + 1
-            loader = WindowLoader(data, window=window, batch_size=tc.batch_size, seed=seed)
+            labels = ("target_pos",) if cfg.value.target_loss_weight > 0 else ()
+            loader = WindowLoader(data, window=window, batch_size=tc.batch_size, seed=seed, fields=(*STEP_FIELDS, *labels))
             _, history = train_value(cfg.value, batches(loader), tc, run_dir, reconstruct=reconstruct, progress=progress,
                                      init=init, imagine=_imagine(cfg, vision_params, out))
             _move(run_dir, "model", out, "value")

@@ -57,13 +57,15 @@ def fake_batch(
     stays 0 (an instruction-following failure). Windows start anywhere in the episode, so some
     run past its end (``valid == False``, the last step repeated, as the loader pads).
     ``present`` (default: all) marks rendered views; absent ones are zeros with view_mask False.
+    ``target_pos`` (the optional field) is the named cube's (x, y) in [0, 1] at height 0.05.
     """
     present = np.ones(num_views, bool) if present is None else np.asarray(present, bool)
     if present.shape != (num_views,):
         raise ValueError(f"present: expected {num_views} flags, got {present.shape}")
     rng = np.random.default_rng([seed, batch_size, window])
     s, colors = image_size, list(_COLORS)
-    out: dict[str, list] = {k: [] for k in ("images", "joint_pos", "joint_targets", "ee_pos", "progress", "valid")}
+    out: dict[str, list] = {k: [] for k in ("images", "joint_pos", "joint_targets", "ee_pos", "progress", "valid",
+                                            "target_pos")}
     instructions, distractors, object_ids = [], [], []
     t_ep = np.arange(episode_len + 1) / (episode_len - 1)  # one extra step for targets
     for _ in range(batch_size):
@@ -88,6 +90,7 @@ def fake_batch(
         out["joint_targets"].append(np.concatenate([q[t + 1], grip[t + 1, None]], -1))
         out["ee_pos"].append(np.concatenate([path[t, 0], 0.1 + 0.2 * grip[t, None]], -1))
         out["progress"].append(progress[t])
+        out["target_pos"].append(np.concatenate([path[t, 0], np.full((len(t), 1), 0.05)], -1))  # the named cube
         out["valid"].append(valid)
         instructions.append(text_lib.format_instruction(f"{colors[named]} cube", "bowl"))
         distractors.append((text_lib.format_instruction(f"{colors[other]} cube", "bowl"),))

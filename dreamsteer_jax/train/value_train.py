@@ -234,6 +234,15 @@ def value_pairs(
                 instructions, _distractors_of(raw, source), chosen & (rng.random(b) < cfg.mismatch_in_scene_prob), rng)
             mismatched = mismatched | in_scene
         gain = np.where(mismatched, 0.0, gain)
+    else:
+        mismatched = np.zeros(b, bool)
+    target = {}
+    if cfg.target_loss_weight > 0:  # the named object's grasp point at the first frame, where it is named
+        if "target_pos" not in raw:
+            raise KeyError("batch: value.target_loss_weight > 0 needs 'target_pos' (load the windows with fields "
+                           "including 'target_pos'; simulated datasets record it)")
+        target = dict(target_pos=np.asarray(raw["target_pos"], np.float32)[source, i_idx],
+                      target_weight=(weight * ~mismatched).astype(np.float32))
     return dict(
         image_prev=prev,
         image_next=nxt,
@@ -241,6 +250,7 @@ def value_pairs(
         label=np.clip(cfg.label_scale * gain, -1.0, 1.0).astype(np.float32),
         gain=gain.astype(np.float32),
         weight=weight,
+        **target,
     )
 
 
@@ -276,16 +286,29 @@ def _in_scene_instructions(instructions: list[str], distractors: list[tuple[str,
 
 
 def value_loss(model: ValueModel, batch: Mapping[str, jax.Array], rng: jax.Array) -> tuple[jax.Array, dict]:
-    """``trainer.LossFn``: weighted MSE between progress(prev, next) and the label."""
+    """``trainer.LossFn``: weighted MSE between progress(prev, next) and the label, plus
+    ``value.target_loss_weight`` times the auxiliary grasp-point MSE (``target_pos`` /
+    ``target_weight``, from ``value_pairs``) when the critic has that head."""
     del rng  # deterministic objective
-    pred = vmap_module(model, lambda m, a, b, tok: m.progress(a, b, tok), batch["image_prev"], batch["image_next"], batch["tokens"])
+    frames = (batch["image_prev"], batch["image_next"], batch["tokens"])
+    aux = model.cfg.target_loss_weight > 0
+    if aux:
+        pred, target_mse = vmap_module(model, lambda m, a, b, tok, p: m.progress_and_target_mse(a, b, tok, p),
+                                       *frames, batch["target_pos"])
+    else:
+        pred = vmap_module(model, lambda m, a, b, tok: m.progress(a, b, tok), *frames)
     label = batch["label"].astype(jnp.float32)
     w = batch["weight"].astype(jnp.float32)
     denom = jnp.maximum(w.sum(), 1.0)
     mse = (jnp.square(pred - label) * w).sum() / denom
     moving = w * (jnp.abs(label) > 0.05)
     sign_acc = ((jnp.sign(pred) == jnp.sign(label)) * moving).sum() / jnp.maximum(moving.sum(), 1.0)
-    return mse, {"value_mse": mse, "sign_acc": sign_acc}
+    metrics = {"value_mse": mse, "sign_acc": sign_acc}
+    if not aux:
+        return mse, metrics
+    wt = batch["target_weight"].astype(jnp.float32)
+    metrics["target_mse"] = target = (target_mse * wt).sum() / jnp.maximum(wt.sum(), 1.0)
+    return mse + model.cfg.target_loss_weight * target, metrics
 
 
 def train_value(
