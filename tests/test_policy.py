@@ -212,7 +212,7 @@ def named_cube_position(raw) -> np.ndarray:
 def test_auxiliary_target_head_learns_and_leaves_sampling_alone():
     cfg = dataclasses.replace(CFG, target_loss_weight=1.0)
     raw = PT.fake_batch(8, H + 1, seed=0)
-    ex0 = PT.policy_examples(raw, TOK, H)
+    ex0 = PT.policy_examples({k: v for k, v in raw.items() if k != "target_pos"}, TOK, H)
     raw["target_pos"] = np.repeat(named_cube_position(raw)[:, None], H + 1, 1)
     tcfg = trainer.TrainConfig(steps=120, batch_size=8, lr=3e-3, warmup_steps=10, weight_decay=0.0, log_every=20,
                                ckpt_every=10_000)
