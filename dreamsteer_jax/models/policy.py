@@ -95,6 +95,11 @@ from dreamsteer_jax.types import JOINT_DIM, Observation
 PROPRIO_DIM = 15  # joint_pos 7 + ee_pos 3 + ee_quat 4 + gripper_width 1
 TARGET_CENTER = (0.5, 0.0, 0.05)  # m: the middle of the object workspace; grasp points are regressed
 TARGET_SCALE = 0.2  # as (p - TARGET_CENTER) / TARGET_SCALE, about unit scale
+def target_label(target_pos: Float[Array, "3"]) -> Float[Array, "3"]:
+    """A grasp point (m, world) as the localisation heads regress it: about unit scale."""
+    return (target_pos.astype(jnp.float32) - jnp.asarray(TARGET_CENTER)) / TARGET_SCALE
+
+
 _PROPRIO_FIELDS = (("joint_pos", 7), ("ee_pos", 3), ("ee_quat", 4), ("gripper_width", 1))
 _STD_FLOOR = 1e-6
 
@@ -354,8 +359,7 @@ class FlowPolicyModel(nnx.Module):
         chex.assert_shape(target_pos, (3,))
         present = view_mask.astype(features.dtype)[:, None]
         predicted = self.target_head((features * present).reshape(-1))
-        label = (target_pos.astype(jnp.float32) - jnp.asarray(TARGET_CENTER)) / TARGET_SCALE
-        return jnp.mean(jnp.square(predicted - label))
+        return jnp.mean(jnp.square(predicted - target_label(target_pos)))
 
     def localization_loss(
         self, images: UInt8[Array, "V h w 3"], view_mask: Bool[Array, "V"], tokens: Int[Array, "L"],

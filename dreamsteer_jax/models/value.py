@@ -47,7 +47,7 @@ from jaxtyping import Array, Float, Int, PRNGKeyArray, UInt8
 from dreamsteer_jax.models import FunctionalModel
 from dreamsteer_jax.models import text as text_lib
 from dreamsteer_jax.models.encoders import MLP, ConvEncoder, check_image
-from dreamsteer_jax.models.policy import TARGET_CENTER, TARGET_SCALE
+from dreamsteer_jax.models.policy import target_label
 
 
 @dataclasses.dataclass(frozen=True)
@@ -193,14 +193,13 @@ class ValueModel(nnx.Module):
         target_pos: Float[Array, "3"],
     ) -> tuple[Float[Array, ""], Float[Array, ""]]:
         """``progress`` and the auxiliary head's MSE of the named object's grasp point ``target_pos``
-        (m, world; normalised as the policy's head: ``models.policy.TARGET_CENTER/SCALE``) regressed from
+        (m, world; normalised by ``models.policy.target_label`` as the policy's head) regressed from
         ``image_prev``'s features, from one encoding; needs ``cfg.target_loss_weight > 0``."""
         if self.target_head is None:
             raise ValueError("progress_and_target_mse: the critic has no target head; set value.target_loss_weight > 0")
         chex.assert_shape(target_pos, (3,))
         progress, fa = self._pair(image_prev, image_next, tokens)
-        label = (target_pos.astype(jnp.float32) - jnp.asarray(TARGET_CENTER)) / TARGET_SCALE
-        return progress, jnp.mean(jnp.square(self.target_head(fa) - label))
+        return progress, jnp.mean(jnp.square(self.target_head(fa) - target_label(target_pos)))
 
     def _pair(self, image_prev, image_next, tokens) -> tuple[Float[Array, ""], Float[Array, "Df"]]:
         """(progress, the first frame's features)."""
