@@ -241,3 +241,27 @@ def test_average_rows_pool_successes_and_the_named_counts_under_their_own_names(
     assert (full["object"], full["trials"], full["successes"], full["rate"], full["contacts"]) == ("average", 8, 4, 0.5, 4)
     assert (policy["trials"], policy["successes"], policy["contacts"]) == (4, 0, 2)
     assert "contacts" not in st.average_rows(rows)[0]
+
+
+def test_paired_tables_pairs_one_method_of_two_bundles_over_the_same_scenes(capsys):
+    pt = load_script("experiments/paired_tables.py")
+    meta = {"name": "instruction_following", "seed": 0}
+    old = {"meta": meta, "rows": [
+        {"method": "full", "object": "apple", "contact_bits": "1100", "success_bits": "0000"},
+        {"method": "full", "object": "sponge", "contact_bits": "00", "success_bits": "00"},
+        {"method": "policy", "object": "apple", "contact_bits": "1111"}]}
+    new = {"meta": meta, "rows": [
+        {"method": "full", "object": "apple", "contact_bits": "0111", "success_bits": "0001"},
+        {"method": "full", "object": "sponge", "contact_bits": "01"},
+        {"method": "oracle_all", "object": "apple", "contact_bits": "1111"}]}
+    (row,) = pt.paired_rows(old, new)  # instruction_following reads contact; only "full" is in both
+    assert (row["method"], row["bits"], row["pairs"], row["objects"]) == ("full", "contact_bits", 6, 2)
+    assert (row["only_old"], row["only_new"]) == (1, 3)
+    assert row["old_rate"] == pytest.approx(2 / 6) and row["new_rate"] == pytest.approx(4 / 6)
+    assert row["diff"] == pytest.approx(2 / 6) and row["ci95"][0] < row["diff"] < row["ci95"][1]
+    (succ,) = pt.paired_rows(old, new, bits="success_bits")  # sponge has no success bits in NEW: apple only
+    assert (succ["pairs"], succ["only_new"]) == (4, 1)
+    with pytest.raises(ValueError, match="meta.seed differs"):
+        pt.paired_rows(old, {**new, "meta": {**meta, "seed": 1}})
+    with pytest.raises(ValueError, match="no methods \\['policy'\\]"):
+        pt.paired_rows(old, new, methods=("policy",))
