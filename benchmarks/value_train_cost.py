@@ -61,7 +61,7 @@ def main(args: Args) -> None:
     from dreamsteer_jax.models import text as text_lib
     from dreamsteer_jax.train import trainer
     from dreamsteer_jax.train import value_train as vt
-    from dreamsteer_jax.train.entry import _train_cfg
+    from dreamsteer_jax.train.entry import train_config
     from dreamsteer_jax.train.policy_train import fake_batch
 
     if args.steps < 1:
@@ -75,7 +75,7 @@ def main(args: Args) -> None:
     else:
         _, system, params = random_bundle(args.preset, args.seed)
         cfg = get_config(args.preset, (*SHIPPED_PAIRS, *args.override))
-    tc = dataclasses.replace(_train_cfg(cfg, "value", None, args.batch, args.seed, None), log_every=10**6)
+    tc = dataclasses.replace(train_config(cfg, "value", None, args.batch, args.seed, None), log_every=10**6)
     window = max(2 * cfg.value.max_gap, cfg.steer.horizon) + 1
     raws = [fake_batch(tc.batch_size, window, cfg.vision.image_size, cfg.vision.num_views, seed=args.seed + s)
             for s in range(args.steps + 1)]

@@ -34,8 +34,12 @@ from dreamsteer_jax.train import trainer
 COMPONENT_DIRS = {"tokenizer": "tokenizer", "world-model": "world_model", "policy": "policy", "value": "value"}
 
 
-def _train_cfg(cfg: Config, component: str, steps: int | None, batch_size: int | None, seed: int,
-               time_limit_s: float | None = None) -> trainer.TrainConfig:
+def train_config(cfg: Config, component: str, steps: int | None, batch_size: int | None, seed: int,
+                 time_limit_s: float | None = None) -> trainer.TrainConfig:
+    """The preset's ``TrainConfig`` of ``component`` ("tokenizer", "world-model", "policy", "value") with the
+    command line's choices: ``steps`` / ``batch_size`` replace the preset's where given (None keeps it), and
+    ``seed`` / ``time_limit_s`` always. ``dreamsteer train`` and ``benchmarks/value_train_cost.py`` build
+    their training loops from it."""
     tc = getattr(cfg.train, COMPONENT_DIRS[component])
     overrides = {"seed": seed, "time_limit_s": time_limit_s}
     if steps is not None:
@@ -91,7 +95,7 @@ def train_component(component: str, preset: str, data: Sequence[str], out: str, 
     if not data:
         raise ValueError("train: no --data folders given")
     cfg = get_config(preset, overrides)
-    tc = _train_cfg(cfg, component, steps, batch_size, seed, time_limit_s)
+    tc = train_config(cfg, component, steps, batch_size, seed, time_limit_s)
     workers = max(1, min(8, (os.cpu_count() or 2) - 1))
     prefetchers = contextlib.ExitStack()  # closes the worker threads when training ends or fails
     batches = lambda loader: prefetchers.enter_context(Prefetcher(loader.batch, workers=workers))  # noqa: E731
