@@ -21,6 +21,8 @@ k = 1 without primitives is the unsteered policy. Writes `results/proposal_probe
 over states) and ``primitive_rate``. The per-state arrays the curve is computed from (``gain``,
 ``score_real``, ``score_imagined``, ``source``: [states, K_max + 8]) go to
 `proposal_probe_arrays.npz`, so other selectors can be evaluated on them without probing again.
+``summary.by_phase`` splits the states by the task phase they were advanced to (reach, grasp, transport,
+place: ``phase_breakdown``), since a critic can rank one phase's chunks and not another's.
 """
 
 from __future__ import annotations
@@ -82,6 +84,37 @@ def rank_agreement(res: dict) -> dict:
             for name, (a, b) in pairs.items() for pool, mask in candidate_pools(res["source"]).items()}
 
 
+def phase_breakdown(res: dict) -> dict:
+    """Per task phase of the probe states (``eval.probe.PHASES``: state i was advanced by
+    ``ADVANCE_CYCLE[i % 4]``), the within-state Spearman of the value on true and on imagined frames with the
+    gain, and the one-step lift over the first policy sample (``selection``'s ``over_policy``) of their
+    argmax over all candidates (``full``'s pool) and over the policy samples (``policy+steer``'s). A critic
+    can rank one phase's chunks and not another's: Table 3 scores the first contact (reach), Table 2 the
+    whole task."""
+    import numpy as np
+
+    from dreamsteer_jax.eval.probe import (ADVANCE_CYCLE, PHASES, candidate_pools, masked_argmax, probe_advance,
+                                           selection, within_state_spearman)
+
+    advance = probe_advance(len(res["gain"]))
+    out = {}
+    for steps, name in zip(ADVANCE_CYCLE, PHASES):
+        sel = np.flatnonzero(advance == steps)
+        if sel.size == 0:
+            continue
+        r = {k: v[sel] for k, v in res.items()}
+        row = {"states": int(sel.size), "policy_gain": float(r["gain"][:, 0].mean())}
+        for pool, mask in candidate_pools(r["source"]).items():
+            for frames in ("real", "imagined"):
+                score = r[f"score_{frames}"]
+                rho = within_state_spearman(score, r["gain"], mask)
+                lift = selection(r["gain"], r["source"], masked_argmax(score, mask))
+                row[f"{frames}/{pool}"] = {"rho": rho["mean"], "rho_se": rho["se"], "rho_n": rho["n"],
+                                           "lift": lift["over_policy"], "lift_se": lift["over_policy_se"]}
+        out[name] = row
+    return out
+
+
 def main(args: Args) -> None:
     import jax
     import jax.numpy as jnp
@@ -129,6 +162,7 @@ def _report(args: Args, res: dict, t0: float) -> None:
     summary = {f"{r['selector']}{'+primitives' if r['primitives'] else ''}@{r['k']}": r["value"] for r in rows}
     summary["policy"] = float(res["gain"][:, 0].mean())  # the first sample: no steering
     summary["within_state_spearman"] = rank_agreement(res)
+    summary["by_phase"] = phase_breakdown(res)
     meta = run_meta("proposal_probe", args.preset, args.seed, time.time() - t0,
                     config=dataclasses.asdict(args),
                     bundle=None if args.from_arrays else fingerprint(args.checkpoints, args.preset))

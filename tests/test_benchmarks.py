@@ -236,6 +236,27 @@ def test_within_state_spearman_ranks_inside_each_state_and_skips_constant_ones()
     assert two["n"] == 2 and two["mean"] == pytest.approx(0.0)
 
 
+def test_proposal_probe_phases_split_the_states_as_probe_batches_advanced_them():
+    from dreamsteer_jax.eval.probe import ADVANCE_CYCLE, PHASES, probe_advance
+    from dreamsteer_jax.steer.candidates import SOURCE_PRIMITIVE
+
+    pp = load_script("experiments/proposal_probe.py")
+    assert probe_advance(6).tolist() == [*ADVANCE_CYCLE, *ADVANCE_CYCLE[:2]]
+    # 6 states: phases reach, grasp, transport, place, reach, grasp; 2 policy samples + 1 primitive
+    source = np.array([[0, 1, SOURCE_PRIMITIVE]] * 6)
+    gain = np.tile([[0.0, 0.2, 0.1]], (6, 1))
+    real = gain.copy()  # true frames rank every state as the gain does
+    imagined = np.tile([[0.0, 0.2, 0.1]], (6, 1))
+    imagined[[1, 5]] = [0.0, 0.1, 0.9]  # on the grasp states imagination prefers the primitive
+    out = pp.phase_breakdown(dict(gain=gain, source=source, score_real=real, score_imagined=imagined))
+    assert list(out) == list(PHASES) and [out[p]["states"] for p in PHASES] == [2, 2, 1, 1]
+    assert out["reach"]["real/all"]["rho"] == pytest.approx(1.0) and out["reach"]["real/all"]["lift"] == pytest.approx(0.2)
+    assert out["grasp"]["imagined/all"]["lift"] == pytest.approx(0.1)  # the primitive: 0.1 over the first sample's 0
+    assert out["grasp"]["imagined/all"]["rho"] == pytest.approx(0.5)
+    assert out["grasp"]["imagined/policy_samples"]["lift"] == pytest.approx(0.2)
+    assert out["place"]["policy_gain"] == 0.0 and out["place"]["real/all"]["rho_n"] == 1
+
+
 def test_critic_readout_recovers_a_linear_ranking_within_states():
     from dreamsteer_jax.steer.candidates import SOURCE_PRIMITIVE
 

@@ -198,6 +198,13 @@ def masked_argmax(score: np.ndarray, mask: np.ndarray) -> np.ndarray:
 
 
 ADVANCE_CYCLE = (0, 15, 30, 45)  # noisy-expert steps before probing: reach, grasp, transport, place
+PHASES = ("reach", "grasp", "transport", "place")  # the task phase each ADVANCE_CYCLE entry probes
+
+
+def probe_advance(n_states: int) -> np.ndarray:
+    """Noisy-expert steps [n_states] each probe state of ``probe_batches`` was advanced by: ``ADVANCE_CYCLE``
+    in turn, so state i probes phase ``PHASES[i % len(PHASES)]``."""
+    return np.resize(np.asarray(ADVANCE_CYCLE), n_states)
 
 
 def probe_batches(env, system: SteerSystem, cfg: SteerConfig, params: SteerParams, table, n_states: int,
@@ -218,7 +225,7 @@ def probe_batches(env, system: SteerSystem, cfg: SteerConfig, params: SteerParam
 
     probe = jax.jit(jax.vmap(one, in_axes=(None, 0, 0, 0)))
     keys = jax.random.split(jax.random.key(seed), 2 * n_states)
-    advance = np.resize(np.asarray(ADVANCE_CYCLE), n_states)
+    advance = probe_advance(n_states)
     for start in range(0, n_states, batch):
         sl = slice(start, min(start + batch, n_states))
         states = probe_states(env, keys[:n_states][sl], advance[sl])
