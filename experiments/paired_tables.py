@@ -31,7 +31,7 @@ def paired_rows(old: dict, new: dict, bits: str | None = None, methods: tuple[st
     """Per method in both tables: ``old_rate``, ``new_rate`` and ``metrics.paired_difference`` (new - old)
     over each object's episodes both ran (the first n of the longer). Raises ValueError when the tables
     are different ones or ran from different seeds, since then the episodes are not paired."""
-    from dreamsteer_jax.eval.metrics import paired_difference
+    from dreamsteer_jax.eval.metrics import paired_difference, pool_paired_bits
 
     for field in ("name", "seed"):
         if old["meta"].get(field) != new["meta"].get(field):
@@ -45,12 +45,11 @@ def paired_rows(old: dict, new: dict, bits: str | None = None, methods: tuple[st
     for m in dict.fromkeys(k[0] for k in common):
         if methods and m not in methods:
             continue
-        pairs = [(a[k][:n], b[k][:n]) for k in common if k[0] == m for n in [min(len(a[k]), len(b[k]))]]
-        x = [int(c) for s, _ in pairs for c in s]
-        y = [int(c) for _, t in pairs for c in t]
+        keys = [k for k in common if k[0] == m]
+        y, x = pool_paired_bits((b[k], a[k]) for k in keys)
         d = paired_difference(y, x)
-        out.append({"method": m, "bits": bits, "objects": len(pairs), "old_rate": sum(x) / len(x),
-                    "new_rate": sum(y) / len(y), "diff": d["diff"], "ci95": d["ci95"], "pairs": d["pairs"],
+        out.append({"method": m, "bits": bits, "objects": len(keys), "old_rate": float(x.mean()),
+                    "new_rate": float(y.mean()), "diff": d["diff"], "ci95": d["ci95"], "pairs": d["pairs"],
                     "only_old": d["only_second"], "only_new": d["only_first"]})
     if not out:
         raise ValueError(f"paired_rows: no method{'s ' + str(list(methods)) if methods else ''} with {bits!r} "

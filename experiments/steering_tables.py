@@ -318,14 +318,14 @@ def paired_vs(rows, base: str = "policy", bits: str = "success_bits") -> dict:
     """Each method's paired difference from ``base`` (``metrics.paired_difference``) over the episodes
     both ran: per object the method's n episodes against the first n of ``base``'s (the oracles run
     the first ``oracle_trials`` of the same scenes). Rows without ``bits`` (older files) are left out."""
-    from dreamsteer_jax.eval.metrics import paired_difference
+    from dreamsteer_jax.eval.metrics import paired_difference, pool_paired_bits
 
     by = {(r["method"], r["object"]): r[bits] for r in rows if bits in r}
     out = {}
     for m in dict.fromkeys(k[0] for k in by):
-        pairs = [(s, by[base, o][:len(s)]) for (mm, o), s in by.items() if mm == m and (base, o) in by]
+        pairs = [(s, by[base, o]) for (mm, o), s in by.items() if mm == m and (base, o) in by]
         if m != base and pairs:
-            out[m] = paired_difference([int(c) for s, _ in pairs for c in s], [int(c) for _, t in pairs for c in t])
+            out[m] = paired_difference(*pool_paired_bits(pairs))
     return out
 
 

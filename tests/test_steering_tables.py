@@ -243,7 +243,7 @@ def test_average_rows_pool_successes_and_the_named_counts_under_their_own_names(
     assert "contacts" not in st.average_rows(rows)[0]
 
 
-def test_paired_tables_pairs_one_method_of_two_bundles_over_the_same_scenes(capsys):
+def test_paired_tables_pairs_one_method_of_two_bundles_over_the_same_scenes():
     pt = load_script("experiments/paired_tables.py")
     meta = {"name": "instruction_following", "seed": 0}
     old = {"meta": meta, "rows": [

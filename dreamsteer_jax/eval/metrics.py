@@ -44,6 +44,18 @@ def paired_difference(a, b, z: float = 1.959964) -> dict:
             "only_first": int((d > 0).sum()), "only_second": int((d < 0).sum())}
 
 
+def pool_paired_bits(pairs) -> tuple[np.ndarray, np.ndarray]:
+    """Pools per-group 0/1 outcome strings into the two paired arrays ``paired_difference`` takes: ``pairs`` is
+    an iterable of ``(first, second)`` strings such as ``"0110"``, one per group (e.g. one object's episodes
+    under two methods, or under two bundles), each pair cut to its shorter length (the episodes both ran)."""
+    first, second = [], []
+    for a, b in pairs:
+        n = min(len(a), len(b))
+        first += [int(c) for c in a[:n]]
+        second += [int(c) for c in b[:n]]
+    return np.asarray(first), np.asarray(second)
+
+
 def pearson(x, y) -> tuple[float, tuple[float, float]]:
     """Pearson r with a Fisher-z 95% interval."""
     x, y = np.asarray(x, np.float64), np.asarray(y, np.float64)
