@@ -153,6 +153,7 @@ def run_table(env, system, params, cfg, tokenizer, methods, episodes_per_object,
 
     from dreamsteer_jax.eval.closed_loop import run_episodes
     from dreamsteer_jax.eval.metrics import rate_row
+    from dreamsteer_jax.steer.candidates import source_histogram
     from dreamsteer_jax.steer.pipeline import method
 
     steer_cfg = dataclasses.replace(cfg.steer, scorer=scorer, max_samples=max_samples)
@@ -173,6 +174,8 @@ def run_table(env, system, params, cfg, tokenizer, methods, episodes_per_object,
                          "contacts": int(c.sum()), "contact_rate": float(c.mean()),
                          "mean_final_progress": float(res.final_progress[sel].mean()),
                          "policy_choice_rate": float((res.chosen_source[sel] < 100).mean()),
+                         # steering steps per chosen source (the policy samples, then each primitive)
+                         "chosen_source": source_histogram(res.chosen_source[sel]),
                          # per-episode outcomes in episode order, for paired comparisons (paired_vs)
                          "success_bits": _bits(s), "contact_bits": _bits(c)})
         print(f"{m}: {len(rng_index)} episodes in {time.time() - t0:.1f} s (first includes compile), "
@@ -331,15 +334,19 @@ def paired_vs(rows, base: str = "policy", bits: str = "success_bits") -> dict:
 
 def average_rows(rows, counts=()):
     """Per-method pooled row over objects (the tables' "average" column): trials, successes, rate and
-    ci95 of the pooled episodes, plus the pooled sum of each field in ``counts`` (e.g. "contacts")."""
+    ci95 of the pooled episodes, plus the pooled sum of each field in ``counts`` (e.g. "contacts") and,
+    where every row of the method has one, of the ``chosen_source`` histograms (files written before
+    session 41 have none)."""
     from dreamsteer_jax.eval.metrics import rate_row
 
     out = []
     for m in dict.fromkeys(r["method"] for r in rows):
         rs = [r for r in rows if r["method"] == m]
+        hists = [r["chosen_source"] for r in rs if "chosen_source" in r]
+        pooled_hist = {"chosen_source": {k: sum(h[k] for h in hists) for k in hists[0]}} if len(hists) == len(rs) else {}
         out.append({"method": m, "object": "average", **rate_row(sum(r["successes"] for r in rs),
                                                                  sum(r["trials"] for r in rs)),
-                    **{c: sum(r[c] for r in rs) for c in counts}})
+                    **{c: sum(r[c] for r in rs) for c in counts}, **pooled_hist})
     return out
 
 

@@ -241,6 +241,17 @@ def test_average_rows_pool_successes_and_the_named_counts_under_their_own_names(
     assert (full["object"], full["trials"], full["successes"], full["rate"], full["contacts"]) == ("average", 8, 4, 0.5, 4)
     assert (policy["trials"], policy["successes"], policy["contacts"]) == (4, 0, 2)
     assert "contacts" not in st.average_rows(rows)[0]
+    assert all("chosen_source" not in r for r in st.average_rows(rows))  # rows without histograms (older files)
+
+
+def test_average_rows_pool_the_chosen_source_histograms_of_every_object():
+    hist = lambda p, up: {"policy": p, "up": up}  # noqa: E731
+    rows = [{**_row("full", "phone", 1), "chosen_source": hist(3, 5)},
+            {**_row("full", "mustard", 3), "chosen_source": hist(4, 0)},
+            {**_row("policy", "phone", 0), "chosen_source": hist(8, 0)}, _row("policy", "mustard", 1)]
+    full, policy = st.average_rows(rows)
+    assert full["chosen_source"] == {"policy": 7, "up": 5}
+    assert "chosen_source" not in policy  # one of its rows has none: no partial pool
 
 
 def test_paired_tables_pairs_one_method_of_two_bundles_over_the_same_scenes():

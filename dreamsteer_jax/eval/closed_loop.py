@@ -24,7 +24,7 @@ from jaxtyping import Array, Bool, Float, Int, UInt8
 from dreamsteer_jax.checks import check_int
 from dreamsteer_jax.eval.metrics import rate_row
 from dreamsteer_jax.models import text as text_lib
-from dreamsteer_jax.steer.candidates import source_groups
+from dreamsteer_jax.steer.candidates import source_histogram
 from dreamsteer_jax.steer.pipeline import Method, SteerConfig, SteerParams, SteerSystem, make_steer, stack_methods
 
 
@@ -168,8 +168,7 @@ def summarize(env, result: EpisodeResult, metric: str = "success") -> dict[str, 
     objs = np.asarray(result.target_object)
     names = env.task.object_names
     per_object = {names[o]: rate_row(int(hits[objs == o].sum()), int((objs == o).sum())) for o in np.unique(objs)}
-    src = np.asarray(result.chosen_source).ravel()
-    hist = {name: int(mask.sum()) for name, mask in source_groups(src).items()}
+    hist = source_histogram(np.asarray(result.chosen_source))
     return {
         "metric": metric,
         "overall": rate_row(int(hits.sum()), hits.size),

@@ -30,6 +30,11 @@ def source_groups(source, policy_label: str = "policy") -> dict:
     return groups
 
 
+def source_histogram(source) -> dict[str, int]:
+    """How many entries of ``source`` (any shape) fall in each ``source_groups`` group."""
+    return {name: int(mask.sum()) for name, mask in source_groups(source).items()}
+
+
 def gripper_command_of(gripper_width: Float[Array, "1"], open_width: float, closed_below: float = 0.9) -> Float[Array, ""]:
     """The gripper command a translation primitive holds: closed (1) when the fingers are not
     (nearly) fully open, i.e. while something is grasped or the gripper was commanded shut."""
