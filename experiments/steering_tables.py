@@ -300,7 +300,8 @@ def earlier_part(args: Args, name: str, bundle_id: str, key: str = "method", reu
         own["bundle"] = reuse.fingerprint
     earlier = {v for p in parts for v in p["measured"]}
     parts.append({**own, "measured": sorted({_part_key(r, key) for r in rows} - earlier)})
-    return rows, parts, {} if reused else payload["summary"]
+    # a part none of whose rows were kept (all dropped by --reuse-from) no longer describes the file
+    return rows, [p for p in parts if p["measured"]], {} if reused else payload["summary"]
 
 
 def _part_key(row: dict, key: str | tuple[str, ...]):

@@ -160,7 +160,11 @@ def test_reuse_from_keeps_the_rows_of_methods_that_read_no_changed_component(tmp
     meta = report.run_meta("proposal_count", "tiny", 0, 5.0, config=dataclasses.asdict(args), bundle=old_id)
     report.write_results("proposal_count", [{**_row("full", obj="mustard"), "k": 1}], {}, meta, tmp_path)
     rows, parts, _ = st.earlier_part(args, "proposal_count", new_id, key=st.PROPOSAL_KEY, reuse=reuse)
-    assert rows == [] and parts[-1]["measured"] == [] and parts[-1]["bundle"] == old_id
+    assert rows == [] and parts == []  # no part of that file describes a kept row
+    # a part all of whose methods were dropped is dropped too (session 41's file kept one with "measured": [])
+    _write_part(args, tmp_path, old_id, ["policy", "full"], parts=[{"commit": "c0", "measured": ["full"]}])
+    _, parts, _ = st.earlier_part(args, "ood_objects", new_id, reuse=reuse)
+    assert [(p["commit"] == "c0", p["measured"]) for p in parts] == [(False, ["policy"])]
 
 
 def test_reuse_from_refuses_bad_input_before_anything_runs(tmp_path, random_bundles):
