@@ -64,7 +64,8 @@ has policy && stage ${T_POLICY:-120} python3 experiments/policy_quality.py --che
 has ood && stage ${T_OOD:-300} $TABLES --tables ood_objects --trials ${TRIALS:-100} --oracle-trials ${ORACLE_TRIALS:-50}
 has instruction && stage ${T_INSTR:-200} $TABLES --tables instruction_following --trials ${TRIALS:-100} \
   --oracle-trials ${ORACLE_TRIALS:-50}
-has proposal && stage ${T_PROP:-200} $TABLES --tables proposal_count --k-trials ${TRIALS:-100}
+# K_OBJECT: the held-out object of the K sweep (steering_tables.py --k-object; default mustard)
+has proposal && stage ${T_PROP:-200} $TABLES --tables proposal_count --k-trials ${TRIALS:-100} ${K_OBJECT:+--k-object $K_OBJECT}
 has latency && stage ${T_LAT:-120} python3 experiments/latency.py --checkpoints $BUNDLE --results $R
 has bench && stage ${T_BENCH:-580} bash benchmarks/gpu_bench.sh $R  # sim_throughput first, then the speed benchmarks
 ls -la "$OUT"
