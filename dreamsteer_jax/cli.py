@@ -19,9 +19,10 @@ Kind = Literal["expert", "noisy_expert", "play", "primitives", "expert_branches"
 Method = Literal["policy", "policy+steer", "full", "random", "primitives+steer", "oracle_world", "oracle_all"]
 
 
-def demo(preset: Preset = "sim", episodes: int = 1, out: str = "demo_out", seed: int = 0,
+def demo(preset: Preset = "sim", episodes: int = 3, out: str = "demo_out", seed: int = 0,
          checkpoints: Optional[str] = None, task: str = "heldout_ood", max_steps: Optional[int] = 60) -> None:
-    """The main job: paired steered vs unsteered episodes with the bundled checkpoints (or the
+    """The main job: ``episodes`` paired steered vs unsteered episodes (the same scenes; 3 pairs take
+    about 160 s on 2 CPU cores from a cold start) with the bundled checkpoints (or the
     scripted expert when none are bundled for the preset); prints a table and writes a video of
     the real view beside the candidates' imagined futures under ``out``."""
     from dreamsteer_jax.eval.demo import run_demo

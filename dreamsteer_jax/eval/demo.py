@@ -21,7 +21,7 @@ from dreamsteer_jax.eval.report import markdown_table
 from dreamsteer_jax.eval.video import grid, label, tile_views, upscale, write_video
 
 
-def run_demo(preset: str = "sim", episodes: int = 1, out: str = "demo_out", seed: int = 0,
+def run_demo(preset: str = "sim", episodes: int = 3, out: str = "demo_out", seed: int = 0,
              checkpoints: str | None = None, task: str = "heldout_ood", max_steps: int | None = 60) -> dict:
     """``max_steps`` caps the control steps per episode (CPU time); ``None`` keeps the preset's."""
     from dreamsteer_jax.bundle import has_bundle
