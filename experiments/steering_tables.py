@@ -344,7 +344,8 @@ def average_rows(rows, counts=()):
     for m in dict.fromkeys(r["method"] for r in rows):
         rs = [r for r in rows if r["method"] == m]
         hists = [r["chosen_source"] for r in rs if "chosen_source" in r]
-        pooled_hist = {"chosen_source": {k: sum(h[k] for h in hists) for k in hists[0]}} if len(hists) == len(rs) else {}
+        pooled_hist = ({"chosen_source": {k: sum(h[k] for h in hists) for k in hists[0]}}
+                       if len(hists) == len(rs) else {})
         out.append({"method": m, "object": "average", **rate_row(sum(r["successes"] for r in rs),
                                                                  sum(r["trials"] for r in rs)),
                     **{c: sum(r[c] for r in rs) for c in counts}, **pooled_hist})
