@@ -12,14 +12,18 @@ reaches the named object less often than the unsteered policy. Metrics over the 
 the expert makes progress on its target (gain > ``min_gain``): ``instruction_accuracy``, the share
 whose own instruction scores above every other one (chance: one over their number), and
 ``instruction_gap``, own score minus the mean other score. Writes
-``results/instruction_contrast.{json,md}`` (one row per target object, one ``all`` row).
+``results/instruction_contrast.{json,md}`` (one row per target object, one ``all`` row); each scene row
+keeps its clips' outcomes (``correct_bits``), so two critics probed on the same clips can be compared
+paired: ``--paired-with EARLIER.json`` adds this run's accuracy minus that file's to the summary.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import json
 import tempfile
 import time
+from pathlib import Path
 
 import tyro
 
@@ -37,6 +41,9 @@ class Args:
     batch: int = 64  # clips scored per compiled call
     seed: int = 0
     results: str = "results"
+    # an earlier instruction_contrast.json probed on the same clips (same data, horizon, stride, min_gain):
+    # the summary gets ``paired_vs`` = this run's accuracy minus that one's, paired over the clips
+    paired_with: str | None = None
 
 
 def other_instructions(instruction: str, task) -> list[str]:
@@ -65,6 +72,31 @@ def clip_starts(valid, horizon: int, stride: int) -> list[tuple[int, int]]:
     return out
 
 
+def scene_bits(rows: list[dict], which: str) -> dict[str, str]:
+    """``{scene: correct_bits}`` of a file's scene rows; ValueError naming ``which`` file lacks them."""
+    out = {r["scene"]: r.get("correct_bits") for r in rows if r["scene"] != "all"}
+    if not out or None in out.values():
+        raise ValueError(f"paired_accuracy: the {which} rows carry no correct_bits per scene (files written "
+                         "before session 41); probe that critic again")
+    return out
+
+
+def paired_accuracy(rows: list[dict], earlier: list[dict]) -> dict:
+    """``metrics.paired_difference`` of clip correctness, ``rows`` minus ``earlier`` (each a file's scene
+    rows with ``correct_bits``), over all scenes and per scene. Refuses rows of other clips: a scene
+    missing from either, other clip counts, or no ``correct_bits`` (files written before session 41)."""
+    from dreamsteer_jax.eval.metrics import paired_difference, pool_paired_bits
+
+    now, then = scene_bits(rows, "new"), scene_bits(earlier, "earlier")
+    counts = lambda d: {k: len(v) for k, v in d.items()}  # noqa: E731
+    if counts(now) != counts(then):
+        raise ValueError(f"paired_accuracy: the two files probed other clips: clips per scene {counts(now)} "
+                         f"here, {counts(then)} in the earlier file")
+    out = {"all": paired_difference(*pool_paired_bits((now[k], then[k]) for k in now))}
+    out.update({k: paired_difference(*pool_paired_bits([(now[k], then[k])])) for k in now if len(now[k]) > 1})
+    return out
+
+
 def main(args: Args) -> None:
     import jax
     import jax.numpy as jnp
@@ -73,11 +105,16 @@ def main(args: Args) -> None:
     from dreamsteer_jax.bundle import fingerprint, load_bundle
     from dreamsteer_jax.data.generate import generate_dataset
     from dreamsteer_jax.data.shards import load_shard, read_manifest
+    from dreamsteer_jax.eval.metrics import outcome_bits
     from dreamsteer_jax.eval.report import run_meta, write_results
     from dreamsteer_jax.models import text as text_lib
     from dreamsteer_jax.sim.tasks import get_task
     from dreamsteer_jax.steer.pipeline import score_frames
 
+    earlier = None
+    if args.paired_with is not None:  # checked before anything is probed
+        earlier = json.loads(Path(args.paired_with).read_text())
+        scene_bits(earlier["rows"], f"--paired-with {args.paired_with}")
     t0 = time.time()
     cfg, system, params = load_bundle(args.checkpoints, args.preset)
     task = get_task(args.task)
@@ -120,14 +157,20 @@ def main(args: Args) -> None:
                 "instruction_accuracy": float((own[m] > alt[m].max(axis=1)).mean()),
                 "chance_accuracy": 1.0 / (1 + alt.shape[1])}
 
-    rows = [row(s, scenes == s) for s in dict.fromkeys(scenes)] + [row("all", np.ones(len(own), bool))]
+    rows = [{**row(s, scenes == s), "correct_bits": outcome_bits(own[scenes == s] > alt[scenes == s].max(axis=1))}
+            for s in dict.fromkeys(scenes)] + [row("all", np.ones(len(own), bool))]
     for r in rows:
         print(r, flush=True)
     summary = {k: rows[-1][k] for k in ("instruction_accuracy", "chance_accuracy", "instruction_gap", "clips")}
     summary.update(task=args.task, mean_true_gain=float(np.mean(gains)))
+    if earlier is not None:
+        summary["paired_vs"] = {"file": args.paired_with, "bundle": earlier["meta"].get("bundle"),
+                                **paired_accuracy(rows, earlier["rows"])}
+        print("paired vs", args.paired_with, summary["paired_vs"]["all"], flush=True)
     meta_out = run_meta("instruction_contrast", args.preset, args.seed, time.time() - t0,
                         config=dataclasses.asdict(args), bundle=fingerprint(args.checkpoints, args.preset))
-    write_results("instruction_contrast", rows, summary, meta_out, args.results)
+    write_results("instruction_contrast", rows, summary, meta_out, args.results,
+                  columns=[k for k in rows[-1]])  # the Markdown table leaves the bit strings out
 
 
 if __name__ == "__main__":

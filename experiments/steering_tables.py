@@ -152,7 +152,7 @@ def run_table(env, system, params, cfg, tokenizer, methods, episodes_per_object,
     import numpy as np
 
     from dreamsteer_jax.eval.closed_loop import run_episodes
-    from dreamsteer_jax.eval.metrics import rate_row
+    from dreamsteer_jax.eval.metrics import outcome_bits, rate_row
     from dreamsteer_jax.steer.candidates import source_histogram
     from dreamsteer_jax.steer.pipeline import method
 
@@ -177,7 +177,7 @@ def run_table(env, system, params, cfg, tokenizer, methods, episodes_per_object,
                          # steering steps per chosen source (the policy samples, then each primitive)
                          "chosen_source": source_histogram(res.chosen_source[sel]),
                          # per-episode outcomes in episode order, for paired comparisons (paired_vs)
-                         "success_bits": _bits(s), "contact_bits": _bits(c)})
+                         "success_bits": outcome_bits(s), "contact_bits": outcome_bits(c)})
         print(f"{m}: {len(rng_index)} episodes in {time.time() - t0:.1f} s (first includes compile), "
               f"success {res.success.mean():.3f}, contact {res.contact.mean():.3f}", flush=True)
         if on_rows is not None:
@@ -314,10 +314,6 @@ def paper_order(rows):
     return sorted(rows, key=lambda r: order.get(r["method"], len(order)))
 
 
-def _bits(outcomes) -> str:
-    return "".join("1" if x else "0" for x in outcomes)
-
-
 def paired_vs(rows, base: str = "policy", bits: str = "success_bits") -> dict:
     """Each method's paired difference from ``base`` (``metrics.paired_difference``) over the episodes
     both ran: per object the method's n episodes against the first n of ``base``'s (the oracles run
@@ -354,7 +350,7 @@ def average_rows(rows, counts=()):
 
 def main(args: Args) -> None:
     from dreamsteer_jax.bundle import fingerprint, load_bundle
-    from dreamsteer_jax.eval.metrics import rate_row
+    from dreamsteer_jax.eval.metrics import outcome_bits, rate_row
     from dreamsteer_jax.eval.report import run_meta
     from dreamsteer_jax.models import text as text_lib
     from dreamsteer_jax.sim.env import make_env
@@ -451,7 +447,7 @@ def main(args: Args) -> None:
                                seed=args.seed + 2, num_samples=k, batch=env_batch(args.batch, slots, args.max_lanes),
                                rng_index=idx)
             rows.append({"method": name, "object": args.k_object, "k": k, "slots": slots,
-                         **rate_row(int(res.success.sum()), len(idx)), "success_bits": _bits(res.success)})
+                         **rate_row(int(res.success.sum()), len(idx)), "success_bits": outcome_bits(res.success)})
             print(rows[-1], flush=True)
             rows.sort(key=lambda r: (args.k_methods.index(r["method"]) if r["method"] in args.k_methods
                                      else len(args.k_methods), r["k"]))

@@ -628,6 +628,32 @@ def test_instruction_contrast_names_other_objects_and_scores_every_clip(tmp_path
     assert total["scene"] == "all" and total["clips"] == sum(r["clips"] for r in out["rows"][:-1]) > 0
     assert 0.0 <= out["summary"]["instruction_accuracy"] <= 1.0 and out["summary"]["chance_accuracy"] == 0.25
     assert out["meta"]["bundle"]
+    scenes = out["rows"][:-1]
+    assert all(len(r["correct_bits"]) == r["clips"] for r in scenes)
+    assert sum(r["correct_bits"].count("1") for r in scenes) == round(out["summary"]["instruction_accuracy"] * total["clips"])
+    # the same critic on the same clips, paired with the first run: no clip changes
+    first = tmp_path / "first.json"
+    (tmp_path / "instruction_contrast.json").rename(first)
+    ic.main(dataclasses.replace(args, paired_with=str(first)))
+    paired = json.loads((tmp_path / "instruction_contrast.json").read_text())["summary"]["paired_vs"]
+    assert paired["all"]["diff"] == 0.0 and paired["all"]["pairs"] == total["clips"] and paired["bundle"] == out["meta"]["bundle"]
+
+
+def test_instruction_contrast_pairs_two_critics_clip_by_clip_and_refuses_other_clips(tmp_path):
+    ic = load_script("experiments/instruction_contrast.py")
+    new = [{"scene": "apple", "correct_bits": "1100"}, {"scene": "banana", "correct_bits": "10"}, {"scene": "all"}]
+    old = [{"scene": "apple", "correct_bits": "0100"}, {"scene": "banana", "correct_bits": "01"}, {"scene": "all"}]
+    out = ic.paired_accuracy(new, old)
+    assert (out["all"]["diff"], out["all"]["only_first"], out["all"]["only_second"]) == (pytest.approx(1 / 6), 2, 1)
+    assert out["apple"]["diff"] == 0.25 and out["banana"]["diff"] == 0.0
+    with pytest.raises(ValueError, match="other clips"):
+        ic.paired_accuracy(new, [{**old[0], "correct_bits": "010"}, old[1]])
+    with pytest.raises(ValueError, match="no correct_bits"):
+        ic.paired_accuracy(new, [{"scene": "apple", "clips": 4}])
+    # a --paired-with file without bits is refused before anything is probed (no bundle at that path)
+    (tmp_path / "old.json").write_text(json.dumps({"meta": {}, "rows": [{"scene": "apple", "clips": 4}]}))
+    with pytest.raises(ValueError, match="--paired-with"):
+        ic.main(ic.Args(checkpoints=str(tmp_path / "no_bundle"), paired_with=str(tmp_path / "old.json")))
 
 
 def test_value_train_cost_times_each_part_of_a_critic_step(tmp_path):

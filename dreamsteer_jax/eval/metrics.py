@@ -44,6 +44,12 @@ def paired_difference(a, b, z: float = 1.959964) -> dict:
             "only_first": int((d > 0).sum()), "only_second": int((d < 0).sum())}
 
 
+def outcome_bits(outcomes) -> str:
+    """0/1 outcomes [N] (bools or ints) as a string such as ``"0110"``, the form results files keep per
+    group for paired comparisons (``pool_paired_bits``)."""
+    return "".join("1" if x else "0" for x in np.asarray(outcomes).ravel())
+
+
 def pool_paired_bits(pairs) -> tuple[np.ndarray, np.ndarray]:
     """Pools per-group 0/1 outcome strings into the two paired arrays ``paired_difference`` takes: ``pairs`` is
     an iterable of ``(first, second)`` strings such as ``"0110"``, one per group (e.g. one object's episodes
