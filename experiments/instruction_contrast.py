@@ -20,6 +20,7 @@ paired: ``--paired-with EARLIER.json`` adds this run's accuracy minus that file'
 from __future__ import annotations
 
 import dataclasses
+import hashlib
 import json
 import tempfile
 import time
@@ -81,10 +82,13 @@ def scene_bits(rows: list[dict], which: str) -> dict[str, str]:
     return out
 
 
-def paired_accuracy(rows: list[dict], earlier: list[dict]) -> dict:
+def paired_accuracy(rows: list[dict], earlier: list[dict], clips_sha1: str | None = None,
+                    earlier_sha1: str | None = None) -> dict:
     """``metrics.paired_difference`` of clip correctness, ``rows`` minus ``earlier`` (each a file's scene
     rows with ``correct_bits``), over all scenes and per scene. Refuses rows of other clips: a scene
-    missing from either, other clip counts, or no ``correct_bits`` (files written before session 41)."""
+    missing from either, other clip counts, other clip pixels (``clips_sha1`` of both summaries, when
+    both are given: episodes generated on another device can differ), or no ``correct_bits`` (files
+    written before session 41)."""
     from dreamsteer_jax.eval.metrics import paired_difference, pool_paired_bits
 
     now, then = scene_bits(rows, "new"), scene_bits(earlier, "earlier")
@@ -92,6 +96,9 @@ def paired_accuracy(rows: list[dict], earlier: list[dict]) -> dict:
     if counts(now) != counts(then):
         raise ValueError(f"paired_accuracy: the two files probed other clips: clips per scene {counts(now)} "
                          f"here, {counts(then)} in the earlier file")
+    if clips_sha1 is not None and earlier_sha1 is not None and clips_sha1 != earlier_sha1:
+        raise ValueError(f"paired_accuracy: the two files probed other clips: clips_sha1 {clips_sha1} here, "
+                         f"{earlier_sha1} in the earlier file (regenerate the clips once and probe both critics)")
     out = {"all": paired_difference(*pool_paired_bits((now[k], then[k]) for k in now))}
     out.update({k: paired_difference(*pool_paired_bits([(now[k], then[k])])) for k in now if len(now[k]) > 1})
     return out
@@ -129,6 +136,7 @@ def main(args: Args) -> None:
     score = jax.jit(jax.vmap(lambda clip, t: score_frames(system, params, clip[0], clip[1:], t)))
 
     own, alt, gains, scenes = [], [], [], []
+    clips_sha1 = hashlib.sha1()  # of the scored clips' pixels, in order: tells whether two runs scored the same clips
     for shard in read_manifest(data)["shards"]:
         arrays, meta = load_shard(data, shard["name"])
         starts = [(e, t) for e, t in clip_starts(arrays["valid"], h, args.stride)
@@ -136,7 +144,9 @@ def main(args: Args) -> None:
         for i in range(0, len(starts), args.batch):
             part = starts[i:i + args.batch]
             padded = part + part[-1:] * (args.batch - len(part))  # one batch shape: one compile
-            clips = jnp.asarray(np.stack([arrays["images"][e, t:t + h + 1, view] for e, t in padded]))
+            host_clips = np.stack([arrays["images"][e, t:t + h + 1, view] for e, t in padded])
+            clips_sha1.update(np.ascontiguousarray(host_clips[:len(part)]).tobytes())
+            clips = jnp.asarray(host_clips)
             texts = [[meta[e]["instruction"], *other_instructions(meta[e]["instruction"], task)] for e, _ in padded]
             scores = np.stack([np.asarray(score(clips, jnp.asarray(tok.encode_batch([tx[k] for tx in texts])[0])))
                                for k in range(len(texts[0]))], axis=1)[:len(part)]  # [N, 1 + others]: own first
@@ -162,10 +172,11 @@ def main(args: Args) -> None:
     for r in rows:
         print(r, flush=True)
     summary = {k: rows[-1][k] for k in ("instruction_accuracy", "chance_accuracy", "instruction_gap", "clips")}
-    summary.update(task=args.task, mean_true_gain=float(np.mean(gains)))
+    summary.update(task=args.task, mean_true_gain=float(np.mean(gains)), clips_sha1=clips_sha1.hexdigest())
     if earlier is not None:
         summary["paired_vs"] = {"file": args.paired_with, "bundle": earlier["meta"].get("bundle"),
-                                **paired_accuracy(rows, earlier["rows"])}
+                                **paired_accuracy(rows, earlier["rows"], summary["clips_sha1"],
+                                                  earlier["summary"].get("clips_sha1"))}
         print("paired vs", args.paired_with, summary["paired_vs"]["all"], flush=True)
     meta_out = run_meta("instruction_contrast", args.preset, args.seed, time.time() - t0,
                         config=dataclasses.asdict(args), bundle=fingerprint(args.checkpoints, args.preset))

@@ -637,6 +637,7 @@ def test_instruction_contrast_names_other_objects_and_scores_every_clip(tmp_path
     ic.main(dataclasses.replace(args, paired_with=str(first)))
     paired = json.loads((tmp_path / "instruction_contrast.json").read_text())["summary"]["paired_vs"]
     assert paired["all"]["diff"] == 0.0 and paired["all"]["pairs"] == total["clips"] and paired["bundle"] == out["meta"]["bundle"]
+    assert len(out["summary"]["clips_sha1"]) == 40  # the same clips in both runs, or the pairing above is refused
 
 
 def test_instruction_contrast_pairs_two_critics_clip_by_clip_and_refuses_other_clips(tmp_path):
@@ -648,6 +649,9 @@ def test_instruction_contrast_pairs_two_critics_clip_by_clip_and_refuses_other_c
     assert out["apple"]["diff"] == 0.25 and out["banana"]["diff"] == 0.0
     with pytest.raises(ValueError, match="other clips"):
         ic.paired_accuracy(new, [{**old[0], "correct_bits": "010"}, old[1]])
+    with pytest.raises(ValueError, match="clips_sha1 ab here, cd"):  # same counts, other pixels
+        ic.paired_accuracy(new, old, "ab", "cd")
+    assert ic.paired_accuracy(new, old, "ab", None) == out  # an earlier file without a digest: counts only
     with pytest.raises(ValueError, match="no correct_bits"):
         ic.paired_accuracy(new, [{"scene": "apple", "clips": 4}])
     # a --paired-with file without bits is refused before anything is probed (no bundle at that path)

@@ -6,6 +6,7 @@
 #   STAGES="build probe" T_BUILD=440 bash experiments/gpu/build.sh            # carry .whl
 #   STAGES="policy ood" BUNDLE=runs/sim_bundle bash experiments/gpu/build.sh  # carry .whl runs/sim_bundle
 #   STAGES="ood" BUNDLE=runs/sim_bundle PRIOR=runs/prior bash experiments/gpu/build.sh  # continue cut tables
+#   STAGES="build contrast" BUILD_ARGS="--components value ..." bash experiments/gpu/build.sh  # screen a new critic
 #   STAGES="ood" BUNDLE=runs/b2 PRIOR=runs/prior REUSE_FROM=runs/b1 bash experiments/gpu/build.sh  # b2 retrains
 #     b1's value only: keep PRIOR's (b1's) rows of the methods that read no changed component, rerun the rest
 #
@@ -19,7 +20,7 @@
 set -o pipefail
 . experiments/gpu/setup.sh || exit 1
 R=/tmp/results; mkdir -p $R
-STAGES=${STAGES:-"build probe fit policy ood instruction proposal latency bench"}
+STAGES=${STAGES:-"build contrast probe fit policy ood instruction proposal latency bench"}
 BUNDLE=${BUNDLE:-/tmp/sim_bundle}
 pack() { local t="$OUT/results.tar.$BASHPID"; tar -C /tmp -cf "$t" results && mv "$t" "$OUT/results.tar"; }
 # also every 30 s: a call cut by the device's own time limit (not a stage's) still returns the rows
@@ -55,6 +56,16 @@ fi
 TABLES="python3 experiments/steering_tables.py --checkpoints $BUNDLE --results $R --batch ${TABLE_BATCH:-256}"
 # REUSE_FROM: a carried bundle folder PRIOR's files were measured with (steering_tables.py --reuse-from)
 TABLES="$TABLES ${PRIOR:+--resume} ${REUSE_FROM:+--reuse-from $REUSE_FROM} ${TABLE_METHODS:+--methods $TABLE_METHODS}"
+# contrast: the critic's instruction probe (experiments/instruction_contrast.py) on BUNDLE paired with CONTRAST_BASE's
+# (default: the shipped bundle) over one set of expert clips generated here, a screen of a critic before its Table 3;
+# -> $R/instruction_contrast.{json,md} (summary.paired_vs) and the base's as instruction_contrast_base.json
+C=/tmp/contrast
+has contrast && rm -rf $C && stage ${T_CONTRAST:-240} bash -c "python3 -m dreamsteer_jax.cli generate --kind expert \
+  --split instruction_following --episodes 32 --preset sim --seed 0 --batch 32 --out $C/clips \
+  && python3 experiments/instruction_contrast.py --data $C/clips --checkpoints ${CONTRAST_BASE:-dreamsteer_jax/checkpoints/sim} \
+     --results $C/base && cp $C/base/instruction_contrast.json $R/instruction_contrast_base.json \
+  && python3 experiments/instruction_contrast.py --data $C/clips --checkpoints $BUNDLE --results $R \
+     --paired-with $C/base/instruction_contrast.json"
 # T_PROBE: on an H200 (2026-12-19) the first 64-state batch (two compiles) had not finished after 95 s
 has probe && stage ${T_PROBE:-200} python3 experiments/imagination_quality.py --checkpoints $BUNDLE \
   --states ${PROBE_STATES:-256} --results $R
