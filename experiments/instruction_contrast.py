@@ -159,15 +159,16 @@ def main(args: Args) -> None:
     if not own:
         raise ValueError(f"no clip of {h + 1} valid steps gains >= {args.min_gain} progress in {data}")
     own, alt, scenes = np.concatenate(own), np.concatenate(alt), np.asarray(scenes)
+    correct = own > alt.max(axis=1)  # [clips]: the own instruction scores above every other one
 
     def row(name: str, m) -> dict:
         return {"scene": str(name), "clips": int(m.sum()), "own_score": float(own[m].mean()),
                 "distractor_score": float(alt[m].mean()),
                 "instruction_gap": float((own[m] - alt[m].mean(axis=1)).mean()),
-                "instruction_accuracy": float((own[m] > alt[m].max(axis=1)).mean()),
+                "instruction_accuracy": float(correct[m].mean()),
                 "chance_accuracy": 1.0 / (1 + alt.shape[1])}
 
-    rows = [{**row(s, scenes == s), "correct_bits": outcome_bits(own[scenes == s] > alt[scenes == s].max(axis=1))}
+    rows = [{**row(s, scenes == s), "correct_bits": outcome_bits(correct[scenes == s])}
             for s in dict.fromkeys(scenes)] + [row("all", np.ones(len(own), bool))]
     for r in rows:
         print(r, flush=True)

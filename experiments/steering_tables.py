@@ -170,12 +170,12 @@ def run_table(env, system, params, cfg, tokenizer, methods, episodes_per_object,
         for o in objects:
             sel = object_of == o
             s, c = res.success[sel], res.contact[sel]
+            hist = source_histogram(res.chosen_source[sel])  # steering steps per chosen source
             rows.append({"method": m, "object": o, **rate_row(int(s.sum()), int(sel.sum())),
                          "contacts": int(c.sum()), "contact_rate": float(c.mean()),
                          "mean_final_progress": float(res.final_progress[sel].mean()),
-                         "policy_choice_rate": float((res.chosen_source[sel] < 100).mean()),
-                         # steering steps per chosen source (the policy samples, then each primitive)
-                         "chosen_source": source_histogram(res.chosen_source[sel]),
+                         "policy_choice_rate": hist["policy"] / sum(hist.values()),
+                         "chosen_source": hist,  # the policy samples, then each primitive
                          # per-episode outcomes in episode order, for paired comparisons (paired_vs)
                          "success_bits": outcome_bits(s), "contact_bits": outcome_bits(c)})
         print(f"{m}: {len(rng_index)} episodes in {time.time() - t0:.1f} s (first includes compile), "
