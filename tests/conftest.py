@@ -1,4 +1,5 @@
-"""Test-wide settings: CPU, persistent compilation cache (compilation dominates CPU test time)."""
+"""Test-wide settings: CPU, fast-compiling XLA flags and a persistent compilation cache (compilation
+dominates CPU test time)."""
 
 import os
 
@@ -6,6 +7,14 @@ os.environ.setdefault("JAX_PLATFORMS", "cpu")
 os.environ.setdefault(
     "JAX_COMPILATION_CACHE_DIR", os.path.join(os.path.expanduser("~"), ".cache", "dreamsteer_jax", "jax_cache")
 )
+
+# Tests are compile-bound on CPU: without LLVM's optimisation passes the whole suite compiled cold
+# (empty cache, 2 cores) took 1,117 s instead of 1,520 s, and warm 518 s instead of 512 s (session 42).
+# Appended, so a user's own XLA_FLAGS are kept; the package adds its flag after these.
+_FAST_COMPILE = ("--xla_backend_optimization_level=0", "--xla_llvm_disable_expensive_passes=true")
+os.environ["XLA_FLAGS"] = " ".join(
+    [os.environ.get("XLA_FLAGS", "")] + [f for f in _FAST_COMPILE if f.split("=")[0] not in os.environ.get("XLA_FLAGS", "")]
+).strip()
 
 import dreamsteer_jax  # noqa: E402,F401  (sets XLA flags before the backend starts)
 import jax  # noqa: E402

@@ -7,6 +7,7 @@
 #   STAGES="policy ood" BUNDLE=runs/sim_bundle bash experiments/gpu/build.sh  # carry .whl runs/sim_bundle
 #   STAGES="ood" BUNDLE=runs/sim_bundle PRIOR=runs/prior bash experiments/gpu/build.sh  # continue cut tables
 #   STAGES="build contrast" BUILD_ARGS="--components value ..." bash experiments/gpu/build.sh  # screen a new critic
+#   STAGES="build contrast instruction" CONTRAST_GATE=0 ... # its Table 3 only if the screen beats the shipped critic
 #   STAGES="ood" BUNDLE=runs/b2 PRIOR=runs/prior REUSE_FROM=runs/b1 bash experiments/gpu/build.sh  # b2 retrains
 #     b1's value only: keep PRIOR's (b1's) rows of the methods that read no changed component, rerun the rest
 #
@@ -66,6 +67,16 @@ has contrast && rm -rf $C && stage ${T_CONTRAST:-240} bash -c "python3 -m dreams
      --results $C/base && cp $C/base/instruction_contrast.json $R/instruction_contrast_base.json \
   && python3 experiments/instruction_contrast.py --data $C/clips --checkpoints $BUNDLE --results $R \
      --paired-with $C/base/instruction_contrast.json"
+# CONTRAST_GATE=D: with "contrast", the table stages (ood instruction proposal) run only if the built critic's probe
+# beats CONTRAST_BASE's by more than D (paired accuracy difference, e.g. 0); a missing or failed probe closes the gate too
+if has contrast && [ -n "${CONTRAST_GATE:-}" ] && ! python3 -c "import json, sys
+d = json.load(open(sys.argv[1]))['summary']['paired_vs']['all']
+print('contrast gate: paired diff', round(d['diff'], 4), 'ci95', [round(x, 4) for x in d['ci95']], 'threshold', sys.argv[2])
+sys.exit(0 if d['diff'] > float(sys.argv[2]) else 1)" "$R/instruction_contrast.json" "$CONTRAST_GATE" 2>&1 | tee -a "$OUT/log.txt"
+then
+  STAGES=$(echo " $STAGES " | sed 's/ ood / /; s/ instruction / /; s/ proposal / /')
+  echo "contrast gate closed: skipping ood instruction proposal; stages left: $STAGES" | tee -a "$OUT/log.txt"
+fi
 # T_PROBE: on an H200 (2026-12-19) the first 64-state batch (two compiles) had not finished after 95 s
 has probe && stage ${T_PROBE:-200} python3 experiments/imagination_quality.py --checkpoints $BUNDLE \
   --states ${PROBE_STATES:-256} --results $R
