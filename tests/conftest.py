@@ -9,7 +9,7 @@ os.environ.setdefault(
 )
 
 # Tests are compile-bound on CPU: without LLVM's optimisation passes the whole suite compiled cold
-# (empty cache, 2 cores) took 1,117 s instead of 1,520 s, and warm 518 s instead of 512 s (session 42).
+# (empty cache, 2 cores, run alone) took 931 s instead of 1,380 s, and warm 518 s instead of 512 s (session 42).
 # Appended, so a user's own XLA_FLAGS are kept; the package adds its flag after these.
 _FAST_COMPILE = ("--xla_backend_optimization_level=0", "--xla_llvm_disable_expensive_passes=true")
 os.environ["XLA_FLAGS"] = " ".join(
