@@ -11,10 +11,11 @@ os.environ.setdefault(
 # Tests are compile-bound on CPU: without LLVM's optimisation passes the whole suite compiled cold
 # (empty cache, 2 cores, run alone) took 931 s instead of 1,380 s, and warm 518 s instead of 512 s (session 42).
 # Appended, so a user's own XLA_FLAGS are kept; the package adds its flag after these.
-_FAST_COMPILE = ("--xla_backend_optimization_level=0", "--xla_llvm_disable_expensive_passes=true")
-os.environ["XLA_FLAGS"] = " ".join(
-    [os.environ.get("XLA_FLAGS", "")] + [f for f in _FAST_COMPILE if f.split("=")[0] not in os.environ.get("XLA_FLAGS", "")]
-).strip()
+_flags = os.environ.get("XLA_FLAGS", "")
+for _flag in ("--xla_backend_optimization_level=0", "--xla_llvm_disable_expensive_passes=true"):
+    if _flag.split("=")[0] not in _flags:
+        _flags = f"{_flags} {_flag}".strip()
+os.environ["XLA_FLAGS"] = _flags
 
 import dreamsteer_jax  # noqa: E402,F401  (sets XLA flags before the backend starts)
 import jax  # noqa: E402

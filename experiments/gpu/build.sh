@@ -61,7 +61,8 @@ TABLES="$TABLES ${PRIOR:+--resume} ${REUSE_FROM:+--reuse-from $REUSE_FROM} ${TAB
 # (default: the shipped bundle) over one set of expert clips generated here, a screen of a critic before its Table 3;
 # -> $R/instruction_contrast.{json,md} (summary.paired_vs) and the base's as instruction_contrast_base.json
 C=/tmp/contrast
-has contrast && rm -rf $C && stage ${T_CONTRAST:-240} bash -c "python3 -m dreamsteer_jax.cli generate --kind expert \
+# (the earlier probe files go first: a warm machine keeps /tmp/results, and the gate below must not read a stale one)
+has contrast && rm -rf $C $R/instruction_contrast.json $R/instruction_contrast_base.json && stage ${T_CONTRAST:-240} bash -c "python3 -m dreamsteer_jax.cli generate --kind expert \
   --split instruction_following --episodes 32 --preset sim --seed 0 --batch 32 --out $C/clips \
   && python3 experiments/instruction_contrast.py --data $C/clips --checkpoints ${CONTRAST_BASE:-dreamsteer_jax/checkpoints/sim} \
      --results $C/base && cp $C/base/instruction_contrast.json $R/instruction_contrast_base.json \
