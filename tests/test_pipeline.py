@@ -131,6 +131,26 @@ def test_score_chunk_does_not_change_scores(system_and_params, full_step):
         assert int(other.chosen) == int(ref.chosen)
 
 
+def test_more_compiled_slots_give_the_same_live_candidates(system_and_params, full_step):
+    """The K sweep runs a K in the smallest compiled slot count >= K (steering_tables.slots_for):
+    K = 3 live samples in 8 slots must be the same 3 samples, primitives and scores as in 5 slots.
+    Equal up to float rounding only: a batched policy sample of another K rounds differently (on the
+    sim bundle ~5e-7 in the actions and up to ~4e-4 in the scores, which decoding to uint8 amplifies)."""
+    system, params = system_and_params
+    cfg, steer = full_step
+    wide_cfg = dataclasses.replace(cfg, max_samples=8)
+    wide = jax.jit(make_steer(system, wide_cfg))
+    args = (_obs(2), _tokens(), jax.random.key(6), jnp.int32(3), method("full")[1])
+    ref, out = steer(params, *args), wide(params, *args)
+    live = np.r_[0:3, cfg.max_samples:cfg.num_candidates]  # 3 samples, then the 8 primitives
+    live_wide = np.r_[0:3, wide_cfg.max_samples:wide_cfg.num_candidates]
+    np.testing.assert_array_equal(np.asarray(out.candidates.valid), [True] * 3 + [False] * 5 + [True] * 8)
+    np.testing.assert_allclose(out.candidates.actions[live_wide], ref.candidates.actions[live], atol=1e-5)
+    np.testing.assert_allclose(out.scores[live_wide], ref.scores[live], atol=1e-3)
+    np.testing.assert_array_equal(out.candidates.source[live_wide], ref.candidates.source[live])
+    assert int(live_wide.tolist().index(int(out.chosen))) == int(live.tolist().index(int(ref.chosen)))
+
+
 def test_bf16_rollout_matches_float32_within_bf16_tolerance(system_and_params):
     """SteerConfig.world_model_dtype="bfloat16" rolls out in bf16 (parameters and context cast
     inside the step) and returns float32 latents close to the float32 rollout."""
