@@ -6,6 +6,7 @@ task's other objects.
 
     python experiments/instruction_contrast.py --episodes 32            # generates the episodes
     python experiments/instruction_contrast.py --data DIR --checkpoints runs/sim_bundle
+    python experiments/instruction_contrast.py --data DIR --ensemble-with runs/b1 runs/b2  # + the shipped critic
 
 Table 3 asks exactly this of the critic: with true rollouts (``oracle_world``) the shipped one
 reaches the named object less often than the unsteered policy. Metrics over the clips in which
@@ -15,6 +16,8 @@ whose own instruction scores above every other one (chance: one over their numbe
 ``results/instruction_contrast.{json,md}`` (one row per target object, one ``all`` row); each scene row
 keeps its clips' outcomes (``correct_bits``), so two critics probed on the same clips can be compared
 paired: ``--paired-with EARLIER.json`` adds this run's accuracy minus that file's to the summary.
+``--ensemble-with`` probes a score-averaged ensemble: every clip and instruction is scored by the critic of
+``--checkpoints`` and by those of the named bundles, and the probe reads the mean of their scores.
 """
 
 from __future__ import annotations
@@ -45,6 +48,8 @@ class Args:
     # an earlier instruction_contrast.json probed on the same clips (same data, horizon, stride, min_gain):
     # the summary gets ``paired_vs`` = this run's accuracy minus that one's, paired over the clips
     paired_with: str | None = None
+    # more bundle folders whose critics score the same clips: the probe reads the mean of all the critics' scores
+    ensemble_with: tuple[str, ...] = ()
 
 
 def other_instructions(instruction: str, task) -> list[str]:
@@ -124,6 +129,7 @@ def main(args: Args) -> None:
         scene_bits(earlier["rows"], f"--paired-with {args.paired_with}")
     t0 = time.time()
     cfg, system, params = load_bundle(args.checkpoints, args.preset)
+    critics = [(system, params)] + [load_bundle(path, args.preset)[1:] for path in args.ensemble_with]
     task = get_task(args.task)
     data, generated = args.data, None
     if data is None:  # generated episodes are removed once scored
@@ -133,7 +139,13 @@ def main(args: Args) -> None:
                          batch=min(args.episodes, 64))
     view, h = cfg.steer.score_view, args.horizon
     tok = text_lib.Tokenizer.from_config(cfg.policy.text)
-    score = jax.jit(jax.vmap(lambda clip, t: score_frames(system, params, clip[0], clip[1:], t)))
+    def scorer(critic_system, critic_params):  # one per critic: their configs may differ (e.g. the localisation head)
+        return jax.jit(jax.vmap(lambda clip, t: score_frames(critic_system, critic_params, clip[0], clip[1:], t)))
+
+    scorers = [scorer(*critic) for critic in critics]
+
+    def score(clips, tokens):  # the critics' mean trajectory score per clip
+        return np.mean([np.asarray(f(clips, tokens)) for f in scorers], axis=0)
 
     own, alt, gains, scenes = [], [], [], []
     clips_sha1 = hashlib.sha1()  # of the scored clips' pixels, in order: tells whether two runs scored the same clips
@@ -148,7 +160,7 @@ def main(args: Args) -> None:
             clips_sha1.update(np.ascontiguousarray(host_clips[:len(part)]).tobytes())
             clips = jnp.asarray(host_clips)
             texts = [[meta[e]["instruction"], *other_instructions(meta[e]["instruction"], task)] for e, _ in padded]
-            scores = np.stack([np.asarray(score(clips, jnp.asarray(tok.encode_batch([tx[k] for tx in texts])[0])))
+            scores = np.stack([score(clips, jnp.asarray(tok.encode_batch([tx[k] for tx in texts])[0]))
                                for k in range(len(texts[0]))], axis=1)[:len(part)]  # [N, 1 + others]: own first
             own.append(scores[:, 0])
             alt.append(scores[:, 1:])
@@ -174,6 +186,8 @@ def main(args: Args) -> None:
         print(r, flush=True)
     summary = {k: rows[-1][k] for k in ("instruction_accuracy", "chance_accuracy", "instruction_gap", "clips")}
     summary.update(task=args.task, mean_true_gain=float(np.mean(gains)), clips_sha1=clips_sha1.hexdigest())
+    if args.ensemble_with:  # the critics whose scores were averaged, --checkpoints' first
+        summary["ensemble"] = [fingerprint(p, args.preset) for p in (args.checkpoints, *args.ensemble_with)]
     if earlier is not None:
         summary["paired_vs"] = {"file": args.paired_with, "bundle": earlier["meta"].get("bundle"),
                                 **paired_accuracy(rows, earlier["rows"], summary["clips_sha1"],

@@ -631,12 +631,15 @@ def test_instruction_contrast_names_other_objects_and_scores_every_clip(tmp_path
     scenes = out["rows"][:-1]
     assert all(len(r["correct_bits"]) == r["clips"] for r in scenes)
     assert sum(r["correct_bits"].count("1") for r in scenes) == round(out["summary"]["instruction_accuracy"] * total["clips"])
-    # the same critic on the same clips, paired with the first run: no clip changes
+    # the same critic on the same clips, as an ensemble with itself (the mean of equal scores is each of them),
+    # paired with the first run: no clip changes
     first = tmp_path / "first.json"
     (tmp_path / "instruction_contrast.json").rename(first)
-    ic.main(dataclasses.replace(args, paired_with=str(first)))
-    paired = json.loads((tmp_path / "instruction_contrast.json").read_text())["summary"]["paired_vs"]
+    ic.main(dataclasses.replace(args, paired_with=str(first), ensemble_with=(str(tmp_path / "bundle"),)))
+    again = json.loads((tmp_path / "instruction_contrast.json").read_text())["summary"]
+    paired = again["paired_vs"]
     assert paired["all"]["diff"] == 0.0 and paired["all"]["pairs"] == total["clips"] and paired["bundle"] == out["meta"]["bundle"]
+    assert again["ensemble"] == [out["meta"]["bundle"]] * 2 and "ensemble" not in out["summary"]
     assert len(out["summary"]["clips_sha1"]) == 40  # the same clips in both runs, or the pairing above is refused
 
 
