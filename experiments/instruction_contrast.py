@@ -129,7 +129,14 @@ def main(args: Args) -> None:
         scene_bits(earlier["rows"], f"--paired-with {args.paired_with}")
     t0 = time.time()
     cfg, system, params = load_bundle(args.checkpoints, args.preset)
-    critics = [(system, params)] + [load_bundle(path, args.preset)[1:] for path in args.ensemble_with]
+    critics = [(system, params)]
+    for path in args.ensemble_with:  # members score the clips cut for --checkpoints' critic: the same view and size
+        member_cfg, member_system, member_params = load_bundle(path, args.preset)
+        for field, want, got in (("steer.score_view", cfg.steer.score_view, member_cfg.steer.score_view),
+                                 ("value.image_size", cfg.value.image_size, member_cfg.value.image_size)):
+            if got != want:
+                raise ValueError(f"--ensemble-with {path}: {field} expected {want} (as --checkpoints), got {got}")
+        critics.append((member_system, member_params))
     task = get_task(args.task)
     data, generated = args.data, None
     if data is None:  # generated episodes are removed once scored

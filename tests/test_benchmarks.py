@@ -640,6 +640,10 @@ def test_instruction_contrast_names_other_objects_and_scores_every_clip(tmp_path
     paired = again["paired_vs"]
     assert paired["all"]["diff"] == 0.0 and paired["all"]["pairs"] == total["clips"] and paired["bundle"] == out["meta"]["bundle"]
     assert again["ensemble"] == [out["meta"]["bundle"]] * 2 and "ensemble" not in out["summary"]
+    # a member that scores another view is refused before any clip is probed
+    save_random_bundle(tmp_path / "other_view", "tiny", overrides=("steer.score_view=1",))
+    with pytest.raises(ValueError, match="steer.score_view expected 0 .*got 1"):
+        ic.main(dataclasses.replace(args, ensemble_with=(str(tmp_path / "other_view"),)))
     assert len(out["summary"]["clips_sha1"]) == 40  # the same clips in both runs, or the pairing above is refused
 
 
