@@ -193,15 +193,16 @@ def main(args: Args) -> None:
         print(r, flush=True)
     summary = {k: rows[-1][k] for k in ("instruction_accuracy", "chance_accuracy", "instruction_gap", "clips")}
     summary.update(task=args.task, mean_true_gain=float(np.mean(gains)), clips_sha1=clips_sha1.hexdigest())
+    bundle_id = fingerprint(args.checkpoints, args.preset)
     if args.ensemble_with:  # the critics whose scores were averaged, --checkpoints' first
-        summary["ensemble"] = [fingerprint(p, args.preset) for p in (args.checkpoints, *args.ensemble_with)]
+        summary["ensemble"] = [bundle_id] + [fingerprint(p, args.preset) for p in args.ensemble_with]
     if earlier is not None:
         summary["paired_vs"] = {"file": args.paired_with, "bundle": earlier["meta"].get("bundle"),
                                 **paired_accuracy(rows, earlier["rows"], summary["clips_sha1"],
                                                   earlier["summary"].get("clips_sha1"))}
         print("paired vs", args.paired_with, summary["paired_vs"]["all"], flush=True)
     meta_out = run_meta("instruction_contrast", args.preset, args.seed, time.time() - t0,
-                        config=dataclasses.asdict(args), bundle=fingerprint(args.checkpoints, args.preset))
+                        config=dataclasses.asdict(args), bundle=bundle_id)
     write_results("instruction_contrast", rows, summary, meta_out, args.results,
                   columns=[k for k in rows[-1]])  # the Markdown table leaves the bit strings out
 

@@ -148,7 +148,7 @@ def test_more_compiled_slots_give_the_same_live_candidates(system_and_params, fu
     np.testing.assert_allclose(out.candidates.actions[live_wide], ref.candidates.actions[live], atol=1e-5)
     np.testing.assert_allclose(out.scores[live_wide], ref.scores[live], atol=1e-3)
     np.testing.assert_array_equal(out.candidates.source[live_wide], ref.candidates.source[live])
-    assert int(live_wide.tolist().index(int(out.chosen))) == int(live.tolist().index(int(ref.chosen)))
+    assert live_wide.tolist().index(int(out.chosen)) == live.tolist().index(int(ref.chosen))
 
 
 def test_bf16_rollout_matches_float32_within_bf16_tolerance(system_and_params):
