@@ -8,6 +8,7 @@
 #   STAGES="ood" BUNDLE=runs/sim_bundle PRIOR=runs/prior bash experiments/gpu/build.sh  # continue cut tables
 #   STAGES="build contrast" BUILD_ARGS="--components value ..." bash experiments/gpu/build.sh  # screen a new critic
 #   STAGES="build contrast instruction" CONTRAST_GATE=0 ... # its Table 3 only if the screen beats the shipped critic
+#   STAGES="contrast" BUNDLE=runs/s2 CONTRAST_EXTRA="runs/s3" CONTRAST_ENSEMBLE=1 ...  # several critics, one clip set
 #   STAGES="ood" BUNDLE=runs/b2 PRIOR=runs/prior REUSE_FROM=runs/b1 bash experiments/gpu/build.sh  # b2 retrains
 #     b1's value only: keep PRIOR's (b1's) rows of the methods that read no changed component, rerun the rest
 #
@@ -62,12 +63,28 @@ TABLES="$TABLES ${PRIOR:+--resume} ${REUSE_FROM:+--reuse-from $REUSE_FROM} ${TAB
 # -> $R/instruction_contrast.{json,md} (summary.paired_vs) and the base's as instruction_contrast_base.json
 C=/tmp/contrast
 # (the earlier probe files go first: a warm machine keeps /tmp/results, and the gate below must not read a stale one)
-has contrast && rm -rf $C $R/instruction_contrast.json $R/instruction_contrast_base.json && stage ${T_CONTRAST:-240} bash -c "python3 -m dreamsteer_jax.cli generate --kind expert \
+has contrast && rm -rf $C $R/instruction_contrast.json $R/instruction_contrast_*.json $R/instruction_contrast_*.md && stage ${T_CONTRAST:-240} bash -c "python3 -m dreamsteer_jax.cli generate --kind expert \
   --split instruction_following --episodes 32 --preset sim --seed 0 --batch 32 --out $C/clips \
   && python3 experiments/instruction_contrast.py --data $C/clips --checkpoints ${CONTRAST_BASE:-dreamsteer_jax/checkpoints/sim} \
      --results $C/base && cp $C/base/instruction_contrast.json $R/instruction_contrast_base.json \
   && python3 experiments/instruction_contrast.py --data $C/clips --checkpoints $BUNDLE --results $R \
      --paired-with $C/base/instruction_contrast.json"
+# CONTRAST_EXTRA: more bundle folders probed on the same clips, each paired with the base
+# (-> $R/instruction_contrast_<folder name>.json); CONTRAST_ENSEMBLE=1 adds BUNDLE + CONTRAST_EXTRA as one
+# score-averaged critic (-> $R/instruction_contrast_ensemble.json), e.g. seeds of one recipe
+if has contrast && [ -f $C/base/instruction_contrast.json ]; then
+  for b in ${CONTRAST_EXTRA:-}; do n=$(basename "$b")
+    stage ${T_CONTRAST_EXTRA:-120} python3 experiments/instruction_contrast.py --data $C/clips --checkpoints "$b" \
+      --results $C/$n --paired-with $C/base/instruction_contrast.json \
+      && cp $C/$n/instruction_contrast.json $R/instruction_contrast_$n.json && cp $C/$n/instruction_contrast.md $R/instruction_contrast_$n.md
+  done
+  [ "${CONTRAST_ENSEMBLE:-0}" = 1 ] && [ -n "${CONTRAST_EXTRA:-}" ] && stage ${T_CONTRAST_EXTRA:-120} python3 \
+    experiments/instruction_contrast.py --data $C/clips --checkpoints $BUNDLE --ensemble-with $CONTRAST_EXTRA \
+    --results $C/ensemble --paired-with $C/base/instruction_contrast.json \
+    && cp $C/ensemble/instruction_contrast.json $R/instruction_contrast_ensemble.json \
+    && cp $C/ensemble/instruction_contrast.md $R/instruction_contrast_ensemble.md
+  pack
+fi
 # CONTRAST_GATE=D: with "contrast", the table stages (ood instruction proposal) run only if the built critic's probe
 # beats CONTRAST_BASE's by more than D (paired accuracy difference, e.g. 0); a missing or failed probe closes the gate too
 if has contrast && [ -n "${CONTRAST_GATE:-}" ] && ! python3 -c "import json, sys
