@@ -680,3 +680,25 @@ def test_value_train_cost_times_each_part_of_a_critic_step(tmp_path):
     assert summary["pair_share"] == pytest.approx(1 - rows["fit_cached"]["median_ms"] / rows["fit_inline"]["median_ms"])
     with pytest.raises(ValueError, match="Args.steps: expected >= 1, got 0"):
         vc.main(vc.Args(preset="tiny", steps=0, results=str(tmp_path)))
+
+
+def test_overlay_draws_runs_of_one_table_as_labelled_series(tmp_path, monkeypatch):
+    plot_tables = load_script("experiments/plot_tables.py")
+
+    drawn = {}
+    monkeypatch.setattr(plot_tables, "plot_table", lambda name, rows, summary, path: drawn.update(name=name, rows=rows))
+    paths = []
+    for label, ks in (("H200", (1, 7)), ("H100", (7, 32))):
+        path = tmp_path / f"{label}.json"
+        path.write_text(json.dumps({"meta": {"name": "proposal_count"},
+                                    "rows": [{"method": "policy+steer", "object": "blue_tape", "k": k, "rate": 0.2} for k in ks]}))
+        paths.append(f"{path}={label}")
+    plot_tables.overlay(tuple(paths), tmp_path / "k.png")
+    assert drawn["name"] == "proposal_count"
+    assert [(r["method"], r["k"]) for r in drawn["rows"]] == [
+        ("policy+steer (H200)", 1), ("policy+steer (H200)", 7), ("policy+steer (H100)", 7), ("policy+steer (H100)", 32)]
+    (tmp_path / "if.json").write_text(json.dumps({"meta": {"name": "instruction_following"}, "rows": []}))
+    with pytest.raises(ValueError, match=r"files of one table, got tables \['instruction_following', 'proposal_count'\]"):
+        plot_tables.overlay((paths[0], f"{tmp_path / 'if.json'}=x"), tmp_path / "k.png")
+    with pytest.raises(ValueError, match=r"expected PATH=LABEL, got 'nolabel'"):
+        plot_tables.overlay(("nolabel",), tmp_path / "k.png")

@@ -15,6 +15,7 @@ def test_each_table_draws_a_png(tmp_path, name):
     pytest.importorskip("matplotlib")
     if name == "proposal_count":
         rows = [_row(m, "mustard", 0.1 * i, k=k) for m in ("policy+steer", "full") for i, k in enumerate((1, 3, 5))]
+        rows.append(_row("policy+steer (rerun)", "mustard", 0.2, k=3))  # a one-point series: an error bar
     else:
         contact = {"contact_rate": 0.3, "contact_ci95": [0.2, 0.4]}
         rows = [_row(m, o, 0.2, **contact) for m in ("policy", "full") for o in ("phone", "mustard")]

@@ -57,8 +57,13 @@ def _curve(ax, rows: list[dict]) -> None:
     for m in dict.fromkeys(r["method"] for r in rows):
         rs = sorted((r for r in rows if r["method"] == m), key=lambda r: r["k"])
         ks = [r["k"] for r in rs]
-        ax.plot(ks, [r["rate"] for r in rs], marker="o", ms=3, label=m)
-        ax.fill_between(ks, [r["ci95"][0] for r in rs], [r["ci95"][1] for r in rs], alpha=0.2)
+        ys, lo, hi = [r["rate"] for r in rs], [r["ci95"][0] for r in rs], [r["ci95"][1] for r in rs]
+        if len(rs) == 1:  # a band of one point draws nothing: an error bar instead
+            ax.errorbar(ks, ys, yerr=[[max(ys[0] - lo[0], 0.0)], [max(hi[0] - ys[0], 0.0)]], marker="o", ms=3,
+                        capsize=3, label=m)
+            continue
+        (line,) = ax.plot(ks, ys, marker="o", ms=3, label=m)
+        ax.fill_between(ks, lo, hi, alpha=0.2, color=line.get_color())
     ax.set_xscale("log", base=2)
     ks = sorted({r["k"] for r in rows})
     ax.set_xticks(ks, [str(k) for k in ks])
