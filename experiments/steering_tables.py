@@ -19,7 +19,9 @@ in traced flags share one compiled program; the oracles (true-simulator rollouts
 A run cut short (e.g. by a GPU call's time limit) keeps the methods it finished; ``--resume``
 continues it: the methods (or K) whose rows the table file in ``--results`` already holds are not
 rerun, provided that file was measured with the same weights (``bundle.fingerprint``) and trial
-counts; ``meta.parts`` then records where and when each earlier part ran. With ``--reuse-from OLD``
+counts; ``meta.parts`` then records where and when each earlier part ran. A larger
+``--oracle-trials`` than the file's extends its oracle rows: only the missing episodes (the next
+ones of the same scenes) run, and their outcomes are appended (``merge_rows``). With ``--reuse-from OLD``
 it also continues a file measured with the bundle in folder OLD, keeping only the rows of methods
 that read none of the components the two bundles differ in (``METHOD_READS``,
 ``bundle.differing_components``): their episodes are the same on both.
@@ -46,9 +48,10 @@ OOD_RUN_ORDER = ((("policy",), "none"), (("full",), "world_model"), (ORACLES, "o
                  (("policy+steer", "primitives+steer"), "world_model"), (("random",), "none"))
 INSTRUCTION_RUN_ORDER = ((("policy",), "none"), (("full",), "world_model"), (ORACLES, "oracle"))
 # Args fields a resumed table must share with the part it continues. batch and tables may differ:
-# episodes are keyed by their index, not by the batch they ran in.
-RESUME_FIELDS = {"ood_objects": ("preset", "trials", "oracle_trials", "seed"),
-                 "instruction_following": ("preset", "trials", "oracle_trials", "seed"),
+# episodes are keyed by their index, not by the batch they ran in. oracle_trials may grow (the
+# oracles run the first oracle_trials of the same scenes; earlier_part refuses fewer).
+RESUME_FIELDS = {"ood_objects": ("preset", "trials", "seed"),
+                 "instruction_following": ("preset", "trials", "seed"),
                  "proposal_count": ("preset", "k_object", "k_trials", "k_slots", "seed")}
 # The scored methods whose proposals K counts, in the order they run: the policy samples alone
 # first, the curve experiments/proposal_probe.py finds most room in (offline, imagination-scored
@@ -191,22 +194,76 @@ def run_groups(env, system, params, cfg, tokenizer, groups, episodes_per_object,
     oracle group on the first ``oracle_trials`` per object; skipped at 0), leaving out the methods
     that ``prior_rows`` (an earlier part, ``--resume``) already holds and, given ``only``, those not in
     it; ``write(rows_so_far)`` after every method; ``walls["learned"|"oracles"]`` accumulate wall
-    seconds. Returns the rows."""
+    seconds. A prior method with fewer episodes per object than its group now runs (a larger
+    ``oracle_trials``) runs only the missing ones, merged into its rows (``merge_rows``). Returns the rows."""
     rows = list(prior_rows)
     for methods, scorer in groups:
         oracle = scorer == "oracle"
-        methods = tuple(m for m in methods if m not in {r["method"] for r in rows} and (only is None or m in only))
-        if not methods or (oracle and not oracle_trials):
+        if oracle and not oracle_trials:
             continue
         eps = {o: i[:oracle_trials] for o, i in episodes_per_object.items()} if oracle else episodes_per_object
-        done, key = list(rows), "oracles" if oracle else "learned"
+        key = "oracles" if oracle else "learned"
 
         def add_wall(seconds, key=key):
             walls[key] = walls.get(key, 0.0) + seconds
 
-        rows += run_table(env, system, params, cfg, tokenizer, methods, eps, scorer, batch, seed,
-                          on_rows=lambda r, done=done: write(done + r), on_wall=add_wall)
+        have = {(r["method"], r["object"]): r["trials"] for r in rows}
+        wanted = [m for m in methods if only is None or m in only]
+        # methods with the same earlier episode counts (none: 0) share one run of the missing episodes
+        todo: dict[tuple[int, ...], list[str]] = {}
+        for m in wanted:
+            counts = tuple(have.get((m, o), 0) for o in eps)
+            if any(n < len(eps[o]) for n, o in zip(counts, eps)):
+                todo.setdefault(counts, []).append(m)
+        for counts, ms in todo.items():
+            missing = {o: eps[o][n:] for n, o in zip(counts, eps) if n < len(eps[o])}
+            earlier = [r for r in rows if r["method"] in ms]
+            done = [r for r in rows if r["method"] not in ms]
+
+            def merged(new, earlier=earlier):
+                return merge_rows(earlier, new) if earlier else new
+
+            new = run_table(env, system, params, cfg, tokenizer, tuple(ms), missing, scorer, batch, seed,
+                            on_rows=lambda r, done=done, merged=merged: write(done + merged(r)), on_wall=add_wall)
+            rows = done + merged(new)
     return rows
+
+
+def merge_rows(earlier: list[dict], later: list[dict]) -> list[dict]:
+    """Rows of one table part extended by the next episodes of the same (method, object): counts
+    add up, rates and intervals are recomputed, the per-episode bits are appended in episode order
+    (``paired_vs`` pairs them by position). The chosen-source histograms add up where both parts
+    have one; otherwise ``policy_choice_rate`` becomes None (files before chosen_source lack the
+    step counts to weight it). ``merged_trials`` lists each part's episode count. Rows of ``earlier``
+    with no continuation in ``later`` are kept as they are, in ``earlier``'s order, then the rest."""
+    from dreamsteer_jax.eval.metrics import rate_row
+
+    by_key = {(r["method"], r["object"]): r for r in later}
+    out = []
+    for a in earlier:
+        b = by_key.pop((a["method"], a["object"]), None)
+        if b is None:
+            out.append(a)
+            continue
+        for bits in ("success_bits", "contact_bits"):
+            if bits not in a:
+                raise ValueError(f"merge_rows: the earlier row of {a['method']} / {a['object']} has no {bits!r} "
+                                 "(a file from before per-episode outcomes); rerun that method instead")
+        n = a["trials"] + b["trials"]
+        row = {**a, **rate_row(a["successes"] + b["successes"], n),
+               "contacts": a["contacts"] + b["contacts"], "contact_rate": (a["contacts"] + b["contacts"]) / n,
+               "mean_final_progress": (a["mean_final_progress"] * a["trials"] + b["mean_final_progress"] * b["trials"]) / n,
+               "success_bits": a["success_bits"] + b["success_bits"], "contact_bits": a["contact_bits"] + b["contact_bits"],
+               "merged_trials": a.get("merged_trials", [a["trials"]]) + [b["trials"]]}
+        if "chosen_source" in a and "chosen_source" in b:
+            hist = {k: a["chosen_source"].get(k, 0) + b["chosen_source"].get(k, 0)
+                    for k in dict.fromkeys([*a["chosen_source"], *b["chosen_source"]])}
+            row.update(chosen_source=hist, policy_choice_rate=hist["policy"] / sum(hist.values()))
+        else:
+            row.pop("chosen_source", None)
+            row["policy_choice_rate"] = None
+        out.append(row)
+    return out + list(by_key.values())
 
 
 def write_table(name: str, rows: list[dict], summary: dict, meta: dict, results: str, **kwargs) -> None:
@@ -284,6 +341,12 @@ def earlier_part(args: Args, name: str, bundle_id: str, key: str = "method", reu
         if then.get(field) != now[field]:
             raise ValueError(f"--resume: {path} was measured with {field}={then.get(field)!r}, this run has "
                              f"{field}={now[field]!r}; run without --resume or into another --results")
+    if name in ("ood_objects", "instruction_following"):  # the oracle rows may be extended, never cut
+        o_then, o_now = (c["trials"] if c.get("oracle_trials") is None else c["oracle_trials"] for c in (then, now))
+        if o_now < o_then:
+            raise ValueError(f"--resume: {path} was measured with oracle_trials={o_then}, this run has "
+                             f"oracle_trials={o_now}; resume with --oracle-trials >= {o_then} (its oracle rows are "
+                             f"extended, never cut)")
     rows = [r for r in payload["rows"] if r.get("object") != "average"]
     parts = list(meta.get("parts", []))
     own = {k: meta.get(k) for k in ("commit", "dirty", "device", "date", "wall_s")}

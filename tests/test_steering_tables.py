@@ -280,3 +280,67 @@ def test_paired_tables_pairs_one_method_of_two_bundles_over_the_same_scenes():
         pt.paired_rows(old, {**new, "meta": {**meta, "seed": 1}})
     with pytest.raises(ValueError, match="no methods \\['policy'\\]"):
         pt.paired_rows(old, new, methods=("policy",))
+
+
+def _bits_row(method, obj, bits, contacts=None, progress=0.5, hist=None):
+    row = {"method": method, "object": obj, "trials": len(bits), "successes": bits.count("1"),
+           "rate": bits.count("1") / len(bits), "ci95": [0.0, 1.0], "contacts": bits.count("1") if contacts is None
+           else contacts, "contact_rate": 0.0, "mean_final_progress": progress, "policy_choice_rate": 0.5,
+           "success_bits": bits, "contact_bits": bits}
+    return {**row, **({"chosen_source": hist} if hist is not None else {})}
+
+
+def test_merge_rows_appends_the_next_episodes_of_each_method_and_object():
+    earlier = [_bits_row("oracle_all", "phone", "10", progress=0.2, hist={"policy": 3, "up": 1}),
+               _bits_row("oracle_all", "mustard", "00", progress=0.0),
+               _bits_row("oracle_world", "phone", "01")]
+    later = [_bits_row("oracle_all", "phone", "111", progress=0.7, hist={"policy": 1, "down": 3}),
+             _bits_row("oracle_all", "mustard", "010", progress=0.5, hist={"policy": 2})]
+    phone, mustard, world = st.merge_rows(earlier, later)
+    assert (phone["trials"], phone["successes"], phone["success_bits"], phone["merged_trials"]) == (5, 4, "10111", [2, 3])
+    assert phone["rate"] == 0.8 and phone["ci95"][0] < 0.8 < phone["ci95"][1]
+    assert phone["mean_final_progress"] == pytest.approx((0.2 * 2 + 0.7 * 3) / 5)
+    assert phone["chosen_source"] == {"policy": 4, "up": 1, "down": 3} and phone["policy_choice_rate"] == 0.5
+    # the earlier part has no histogram: the policy choice rate cannot be weighted, so it is not given
+    assert mustard["policy_choice_rate"] is None and "chosen_source" not in mustard
+    assert (mustard["contacts"], mustard["contact_rate"], mustard["contact_bits"]) == (1, 0.2, "00010")
+    assert world == earlier[2]  # no continuation: kept as it was
+    with pytest.raises(ValueError, match="oracle_all / phone has no 'success_bits'"):
+        st.merge_rows([{k: v for k, v in earlier[0].items() if k != "success_bits"}], later)
+
+
+def test_run_groups_extends_oracle_rows_by_the_missing_episodes_only(monkeypatch):
+    ran = []
+
+    def fake_run_table(env, system, params, cfg, tok, methods, eps, scorer, batch, seed, on_rows=None, on_wall=None):
+        ran.append((methods, scorer, {o: list(i) for o, i in eps.items()}))
+        rows = []
+        for m in methods:
+            on_wall(1.0)
+            rows += [_bits_row(m, o, "1" * len(i)) for o, i in eps.items()]
+            on_rows(rows)
+        return rows
+
+    monkeypatch.setattr(st, "run_table", fake_run_table)
+    eps = {"phone": list(range(10, 16)), "mustard": list(range(20, 26))}
+    prior = ([_bits_row(m, o, "0" * 6) for m in ("policy", "full") for o in eps]
+             + [_bits_row(m, o, "00") for m in st.ORACLES for o in eps])
+    written = []
+    rows = st.run_groups(None, None, None, None, None, st.INSTRUCTION_RUN_ORDER, eps, 4, 4, 0, {}, written.append,
+                         prior_rows=prior)
+    # the two oracles share one run of episodes 3 and 4 of each object's scenes; nothing else runs
+    assert ran == [(st.ORACLES, "oracle", {"phone": [12, 13], "mustard": [22, 23]})]
+    oracle_rows = [r for r in rows if r["method"] in st.ORACLES]
+    assert {(r["trials"], r["success_bits"], tuple(r["merged_trials"])) for r in oracle_rows} == {(4, "0011", (2, 2))}
+    assert len(rows) == len(prior) and all(len(w) == len(prior) for w in written)  # every write holds every row
+
+
+def test_resume_extends_the_oracle_trials_but_never_cuts_them(tmp_path):
+    args = st.Args(results=str(tmp_path), trials=4, oracle_trials=2, resume=True)
+    _write_part(args, tmp_path, "b0", ["policy"])
+    rows, _, _ = st.earlier_part(dataclasses.replace(args, oracle_trials=4), "ood_objects", "b0")
+    assert [r["method"] for r in rows] == ["policy"]
+    with pytest.raises(ValueError, match="oracle_trials=2, this run has oracle_trials=1; resume with --oracle-trials >= 2"):
+        st.earlier_part(dataclasses.replace(args, oracle_trials=1), "ood_objects", "b0")
+    # oracle_trials None means "as trials": 4 >= 2
+    st.earlier_part(dataclasses.replace(args, oracle_trials=None), "ood_objects", "b0")

@@ -52,7 +52,11 @@ if has build; then
   BUNDLE=$BUILD_OUT
 fi
 # PRIOR: a carried folder of table files from an earlier, cut call with the same bundle; the tables
-# then --resume from them (only the methods / K they lack are run)
+# then --resume from them (only the methods / K they lack are run; with a larger ORACLE_TRIALS than
+# PRIOR's, the oracle rows get the missing episodes), e.g. Table 2's and 3's oracles from 50 to 100:
+#   mkdir -p runs/prior && cp results/ood_objects.json results/instruction_following.json runs/prior/ &&
+#   STAGES="ood instruction" BUNDLE=dreamsteer_jax/checkpoints/sim PRIOR=runs/prior ORACLE_TRIALS=100 \
+#   TABLE_METHODS="oracle_world oracle_all" bash experiments/gpu/build.sh
 [ -n "${PRIOR:-}" ] && cp "$PRIOR"/*.json $R/
 # TABLE_METHODS: only these methods of Tables 2 and 3 (e.g. "full policy+steer" after retraining the world model)
 TABLES="python3 experiments/steering_tables.py --checkpoints $BUNDLE --results $R --batch ${TABLE_BATCH:-256}"
