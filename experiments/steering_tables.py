@@ -217,15 +217,12 @@ def run_groups(env, system, params, cfg, tokenizer, groups, episodes_per_object,
                 todo.setdefault(counts, []).append(m)
         for counts, ms in todo.items():
             missing = {o: eps[o][n:] for n, o in zip(counts, eps) if n < len(eps[o])}
-            earlier = [r for r in rows if r["method"] in ms]
+            earlier = [r for r in rows if r["method"] in ms]  # none for methods not run before
             done = [r for r in rows if r["method"] not in ms]
-
-            def merged(new, earlier=earlier):
-                return merge_rows(earlier, new) if earlier else new
-
             new = run_table(env, system, params, cfg, tokenizer, tuple(ms), missing, scorer, batch, seed,
-                            on_rows=lambda r, done=done, merged=merged: write(done + merged(r)), on_wall=add_wall)
-            rows = done + merged(new)
+                            on_rows=lambda r, done=done, earlier=earlier: write(done + merge_rows(earlier, r)),
+                            on_wall=add_wall)
+            rows = done + merge_rows(earlier, new)
     return rows
 
 
@@ -235,7 +232,8 @@ def merge_rows(earlier: list[dict], later: list[dict]) -> list[dict]:
     (``paired_vs`` pairs them by position). The chosen-source histograms add up where both parts
     have one; otherwise ``policy_choice_rate`` becomes None (files before chosen_source lack the
     step counts to weight it). ``merged_trials`` lists each part's episode count. Rows of ``earlier``
-    with no continuation in ``later`` are kept as they are, in ``earlier``'s order, then the rest."""
+    with no continuation in ``later`` are kept as they are, in ``earlier``'s order, then the rest
+    (with ``earlier`` empty: ``later`` as it is)."""
     from dreamsteer_jax.eval.metrics import rate_row
 
     by_key = {(r["method"], r["object"]): r for r in later}

@@ -305,6 +305,7 @@ def test_merge_rows_appends_the_next_episodes_of_each_method_and_object():
     assert mustard["policy_choice_rate"] is None and "chosen_source" not in mustard
     assert (mustard["contacts"], mustard["contact_rate"], mustard["contact_bits"]) == (1, 0.2, "00010")
     assert world == earlier[2]  # no continuation: kept as it was
+    assert st.merge_rows([], later) == later  # nothing earlier: the new rows as they are
     with pytest.raises(ValueError, match="oracle_all / phone has no 'success_bits'"):
         st.merge_rows([{k: v for k, v in earlier[0].items() if k != "success_bits"}], later)
 
@@ -343,4 +344,5 @@ def test_resume_extends_the_oracle_trials_but_never_cuts_them(tmp_path):
     with pytest.raises(ValueError, match="oracle_trials=2, this run has oracle_trials=1; resume with --oracle-trials >= 2"):
         st.earlier_part(dataclasses.replace(args, oracle_trials=1), "ood_objects", "b0")
     # oracle_trials None means "as trials": 4 >= 2
-    st.earlier_part(dataclasses.replace(args, oracle_trials=None), "ood_objects", "b0")
+    rows, _, _ = st.earlier_part(dataclasses.replace(args, oracle_trials=None), "ood_objects", "b0")
+    assert [r["method"] for r in rows] == ["policy"]

@@ -76,17 +76,15 @@ has contrast && rm -rf $C $R/instruction_contrast.json $R/instruction_contrast_*
 # CONTRAST_EXTRA: more bundle folders probed on the same clips, each paired with the base
 # (-> $R/instruction_contrast_<folder name>.json); CONTRAST_ENSEMBLE=1 adds BUNDLE + CONTRAST_EXTRA as one
 # score-averaged critic (-> $R/instruction_contrast_ensemble.json), e.g. seeds of one recipe
+# probe_vs_base NAME ARGS...: instruction_contrast.py ARGS on the clips, paired with the base -> $R/instruction_contrast_NAME.*
+probe_vs_base() { local n=$1; shift
+  stage ${T_CONTRAST_EXTRA:-120} python3 experiments/instruction_contrast.py --data $C/clips "$@" --results $C/$n \
+    --paired-with $C/base/instruction_contrast.json \
+    && for f in json md; do cp $C/$n/instruction_contrast.$f $R/instruction_contrast_$n.$f; done; }
 if has contrast && [ -f $C/base/instruction_contrast.json ]; then
-  for b in ${CONTRAST_EXTRA:-}; do n=$(basename "$b")
-    stage ${T_CONTRAST_EXTRA:-120} python3 experiments/instruction_contrast.py --data $C/clips --checkpoints "$b" \
-      --results $C/$n --paired-with $C/base/instruction_contrast.json \
-      && cp $C/$n/instruction_contrast.json $R/instruction_contrast_$n.json && cp $C/$n/instruction_contrast.md $R/instruction_contrast_$n.md
-  done
-  [ "${CONTRAST_ENSEMBLE:-0}" = 1 ] && [ -n "${CONTRAST_EXTRA:-}" ] && stage ${T_CONTRAST_EXTRA:-120} python3 \
-    experiments/instruction_contrast.py --data $C/clips --checkpoints $BUNDLE --ensemble-with $CONTRAST_EXTRA \
-    --results $C/ensemble --paired-with $C/base/instruction_contrast.json \
-    && cp $C/ensemble/instruction_contrast.json $R/instruction_contrast_ensemble.json \
-    && cp $C/ensemble/instruction_contrast.md $R/instruction_contrast_ensemble.md
+  for b in ${CONTRAST_EXTRA:-}; do probe_vs_base "$(basename "$b")" --checkpoints "$b"; done
+  [ "${CONTRAST_ENSEMBLE:-0}" = 1 ] && [ -n "${CONTRAST_EXTRA:-}" ] \
+    && probe_vs_base ensemble --checkpoints $BUNDLE --ensemble-with $CONTRAST_EXTRA
   pack
 fi
 # CONTRAST_GATE=D: with "contrast", the table stages (ood instruction proposal) run only if the built critic's probe
