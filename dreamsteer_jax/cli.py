@@ -22,7 +22,7 @@ Method = Literal["policy", "policy+steer", "full", "random", "primitives+steer",
 def demo(preset: Preset = "sim", episodes: int = 3, out: str = "demo_out", seed: int = 0,
          checkpoints: Optional[str] = None, task: str = "heldout_ood", max_steps: Optional[int] = 60) -> None:
     """The main job: ``episodes`` paired steered vs unsteered episodes (the same scenes; 3 pairs take
-    about 160 s on 2 CPU cores from a cold start) with the bundled checkpoints (or the
+    about 155 s on 2 CPU cores, 250 s on a first run that compiles) with the bundled checkpoints (or the
     scripted expert when none are bundled for the preset); prints a table and writes a video of
     the real view beside the candidates' imagined futures under ``out``."""
     from dreamsteer_jax.eval.demo import run_demo

@@ -167,7 +167,7 @@ print(markdown_table(rows))
 print("first steering step of the full episode chose", source_name(int(res.chosen_source[1, 0])),
       "- the step opened up above chose", names[chosen])
 print("full:", summarize(env, jax.tree.map(lambda x: x[1:], res))["chosen_source"])
-video = write_video(f"{OUT}/steering_episode.gif", steering_frames(res, 1, K), fps=2)
+video = write_video(f"{OUT}/steering_episode.gif", steering_frames(res, 1), fps=2)
 print("video (real view | imagined candidates, chosen framed):", video)
 
 # %%

@@ -73,30 +73,31 @@ def steering_demo(preset: str, episodes: int, out: str, seed: int, checkpoints: 
     from dreamsteer_jax.eval.metrics import rate_row
     from dreamsteer_jax.models import text as text_lib
     from dreamsteer_jax.sim.env import make_env
-    from dreamsteer_jax.steer.pipeline import SteerConfig, method
+    from dreamsteer_jax.steer.pipeline import method_config
 
     cfg, system, params = load_bundle(checkpoints, preset)
     env_cfg = cfg.env if max_steps is None else dataclasses.replace(cfg.env, episode_length=max_steps)
     env = make_env(task, env_cfg)
     tok = text_lib.Tokenizer.from_config(cfg.policy.text)
-    names = ["policy", "full"]
     t0 = time.time()
-    res = run_episodes(env, system, params, SteerConfig(return_imagined=True), cfg.execute_steps, tok,
-                       [method(n)[1] for n in names for _ in range(episodes)], 2 * episodes, seed=seed,
-                       batch=2 * episodes, record=True, rng_index=np.tile(np.arange(episodes), 2))
-    rows = []
-    for i, n in enumerate(names):
-        sl = slice(i * episodes, (i + 1) * episodes)
-        rows.append({"method": n, **rate_row(int(res.success[sl].sum()), episodes),
-                     "mean_final_progress": float(res.final_progress[sl].mean())})
+    results, rows = {}, []
+    # Each method runs from the same episode keys (paired scenes) with the scorer it needs: the
+    # unsteered policy ignores the scores, so it compiles without the world model, decoder and value
+    # (as steering_tables does) instead of imagining every candidate for nothing.
+    for name in ("policy", "full"):
+        steer_cfg, flags = method_config(name, cfg.steer, return_imagined=name == "full")
+        res = results[name] = run_episodes(env, system, params, steer_cfg, cfg.execute_steps, tok, flags, episodes,
+                                           seed=seed, batch=episodes, record=name == "full")
+        rows.append({"method": name, **rate_row(int(res.success.sum()), episodes),
+                     "mean_final_progress": float(res.final_progress.mean())})
     print(f"\nsteered vs unsteered on {task} (preset {preset}, {episodes} paired episodes, {time.time() - t0:.0f} s)\n")
     print(markdown_table(rows))
-    path = write_video(Path(out) / "steering.gif", steering_frames(res, episodes, cfg.steer.max_samples), fps=2)
+    path = write_video(Path(out) / "steering.gif", steering_frames(results["full"], 0), fps=2)
     print(f"video (real view | imagined candidates, chosen framed): {path}")
     return {"rows": rows, "video": str(path)}
 
 
-def steering_frames(res, episode: int, max_samples: int) -> np.ndarray:
+def steering_frames(res, episode: int) -> np.ndarray:
     """One frame per steering step of episode ``episode``: the real view, then a grid of every
     candidate's last imagined frame labelled with its score, the chosen candidate framed."""
     frames = []
